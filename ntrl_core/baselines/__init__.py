@@ -1,0 +1,1 @@
+"""Classical baselines: fast marching and OMPL."""

@@ -1,0 +1,84 @@
+"""Robots: anything with a dof, joint bounds and a differentiable clearance over configurations.
+
+The model, losses and planners see only this interface, in *unit* configuration coordinates
+(see scene/base.py); arms (URDF) will implement the same protocol later.
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from torch import Tensor
+
+from .scene.base import Scene
+
+
+@runtime_checkable
+class Robot(Protocol):
+    dof: int
+    joint_names: list[str]
+    #: Bound on |d clearance / d q| (unit coords): lets a path check certify whole segments.
+    lipschitz: float
+
+    @property
+    def lower(self) -> np.ndarray:
+        """(dof,) lower joint bounds, unit coordinates."""
+        ...
+
+    @property
+    def upper(self) -> np.ndarray:
+        """(dof,) upper joint bounds, unit coordinates."""
+        ...
+
+    @property
+    def scale(self) -> float:
+        """Native units (metres, radians) per unit coordinate."""
+        ...
+
+    def to_unit(self, q): ...
+
+    def from_unit(self, u): ...
+
+    def clearance(self, q: Tensor) -> Tensor:
+        """q: (B, dof) unit coords -> (B,) signed workspace clearance, unit lengths; differentiable."""
+        ...
+
+    def exact_clearance(self, q: np.ndarray) -> np.ndarray:
+        """q: (N, dof) -> (N,) exact signed clearance (validation)."""
+        ...
+
+
+class PointRobot:
+    """A point moving in a 2D or 3D scene: configuration = position."""
+
+    def __init__(self, scene: Scene, radius: float = 0.0) -> None:
+        self.scene = scene
+        self.dof = scene.dim
+        self.joint_names = ["x", "y", "z"][: scene.dim]
+        self.lipschitz = 1.0
+        #: robot radius in scene units, subtracted from the clearance
+        self.radius = float(radius)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.scene.unit_lower
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.scene.unit_upper
+
+    @property
+    def scale(self) -> float:
+        return self.scene.scale
+
+    def to_unit(self, q):
+        return self.scene.to_unit(q)
+
+    def from_unit(self, u):
+        return self.scene.from_unit(u)
+
+    def clearance(self, q: Tensor) -> Tensor:
+        return self.scene.clearance(q) - self.radius / self.scene.scale
+
+    def exact_clearance(self, q: np.ndarray) -> np.ndarray:
+        return self.scene.exact_clearance(q) - self.radius / self.scene.scale

@@ -1,0 +1,150 @@
+"""The obstacle protocol and the Scene: bounds (which are walls), obstacles, and normalisation.
+
+Every computation in ntrl_core happens in *unit* coordinates: u = (x - center) / scale with
+scale = the longest edge of the bounds, so the scene fits in [-0.5, 0.5]^dim along its longest
+axis. Distances and travel times in unit coordinates are multiplied by ``scale`` to report them
+in scene units. Obstacles themselves keep their geometry in scene units.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+class SceneError(ValueError):
+    """A scene file or scene description is malformed (message is meant for the user)."""
+
+
+@runtime_checkable
+class Obstacle(Protocol):
+    """One obstacle kind. Geometry in scene units; all inputs are batches of points."""
+
+    dim: int
+
+    def distance(self, x: Tensor) -> Tensor:
+        """Signed distance to the obstacle, negative inside. x: (B, dim) -> (B,). Differentiable in x."""
+        ...
+
+    def exact_distance(self, x: np.ndarray) -> np.ndarray:
+        """Exact signed distance (validation-grade). x: (N, dim) -> (N,), float64."""
+        ...
+
+    def surface_samples(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Points on the obstacle surface, (n, dim), scene units (for point-cloud encoders, plots)."""
+        ...
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounding box (lower (dim,), upper (dim,)) in scene units."""
+        ...
+
+
+@dataclass
+class Scene:
+    """Bounds (walls) plus obstacles, with conversion to and from unit coordinates.
+
+    kind selects default speed margins and training settings ("maze", "c3d", "indoor", "generic").
+    """
+
+    dim: int
+    lower: np.ndarray
+    upper: np.ndarray
+    obstacles: list = field(default_factory=list)
+    kind: str = "generic"
+    name: str = "scene"
+
+    def __post_init__(self) -> None:
+        self.lower = np.asarray(self.lower, dtype=np.float64).reshape(-1)
+        self.upper = np.asarray(self.upper, dtype=np.float64).reshape(-1)
+        if self.dim not in (2, 3):
+            raise SceneError(f"dim must be 2 or 3, got {self.dim}")
+        if self.lower.shape != (self.dim,) or self.upper.shape != (self.dim,):
+            raise SceneError(f"bounds must be two corners of length {self.dim}")
+        if not np.all(np.isfinite(self.lower)) or not np.all(np.isfinite(self.upper)):
+            raise SceneError("bounds must be finite numbers")
+        if np.any(self.upper <= self.lower):
+            raise SceneError("upper bound must exceed lower bound on every axis")
+        for ob in self.obstacles:
+            if ob.dim != self.dim:
+                raise SceneError(f"obstacle of dim {ob.dim} in a scene of dim {self.dim}")
+
+    # --- normalisation -------------------------------------------------------------------
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.lower + self.upper)
+
+    @property
+    def scale(self) -> float:
+        """Scene units per unit coordinate (the longest edge of the bounds)."""
+        return float(np.max(self.upper - self.lower))
+
+    @property
+    def unit_lower(self) -> np.ndarray:
+        return (self.lower - self.center) / self.scale
+
+    @property
+    def unit_upper(self) -> np.ndarray:
+        return (self.upper - self.center) / self.scale
+
+    def to_unit(self, x):
+        """Scene units -> unit coordinates; numpy or torch, (..., dim)."""
+        if isinstance(x, Tensor):
+            c = torch.as_tensor(self.center, dtype=x.dtype, device=x.device)
+            return (x - c) / self.scale
+        return (np.asarray(x, dtype=np.float64) - self.center) / self.scale
+
+    def from_unit(self, u):
+        """Unit coordinates -> scene units; numpy or torch, (..., dim)."""
+        if isinstance(u, Tensor):
+            c = torch.as_tensor(self.center, dtype=u.dtype, device=u.device)
+            return u * self.scale + c
+        return np.asarray(u, dtype=np.float64) * self.scale + self.center
+
+    # --- clearance -----------------------------------------------------------------------
+    def clearance(self, u: Tensor) -> Tensor:
+        """Signed clearance to walls and obstacles in unit coordinates. u: (B, dim) -> (B,).
+
+        Differentiable in u (the obstacle kinds' torch distances); negative in collision.
+        """
+        lo = torch.as_tensor(self.unit_lower, dtype=u.dtype, device=u.device)
+        hi = torch.as_tensor(self.unit_upper, dtype=u.dtype, device=u.device)
+        d = torch.minimum(u - lo, hi - u).amin(dim=-1)
+        if self.obstacles:
+            x = self.from_unit(u)
+            for ob in self.obstacles:
+                d = torch.minimum(d, ob.distance(x) / self.scale)
+        return d
+
+    def exact_clearance(self, u: np.ndarray) -> np.ndarray:
+        """Exact signed clearance in unit coordinates (validation). u: (N, dim) -> (N,) float64."""
+        u = np.asarray(u, dtype=np.float64).reshape(-1, self.dim)
+        d = np.minimum(u - self.unit_lower, self.unit_upper - u).min(axis=-1)
+        if self.obstacles:
+            x = self.from_unit(u)
+            for ob in self.obstacles:
+                d = np.minimum(d, ob.exact_distance(x) / self.scale)
+        return d
+
+    def surface_samples(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """About n obstacle-surface points in unit coordinates, shared among obstacles by count."""
+        if not self.obstacles:
+            return np.zeros((0, self.dim))
+        per = max(1, n // len(self.obstacles))
+        pts = [ob.surface_samples(per, rng) for ob in self.obstacles]
+        return self.to_unit(np.concatenate(pts, axis=0))
+
+    def sample_free(self, n: int, rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
+        """n uniform collision-free points (exact clearance > margin), unit coordinates."""
+        out: list[np.ndarray] = []
+        have = 0
+        for _ in range(1000):
+            u = rng.uniform(self.unit_lower, self.unit_upper, size=(max(4 * (n - have), 64), self.dim))
+            u = u[self.exact_clearance(u) > margin]
+            out.append(u)
+            have += len(u)
+            if have >= n:
+                return np.concatenate(out)[:n]
+        raise SceneError("could not sample free points: the scene looks fully occupied")

@@ -1,0 +1,1 @@
+"""ntrl_ros: ROS 2 nodes over ntrl_core."""
