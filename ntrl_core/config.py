@@ -1,0 +1,111 @@
+"""Run configuration: dataclasses with working defaults per scene kind, loaded from YAML."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .losses import LossConfig
+from .model.timefield import ModelConfig
+from .samples import SampleConfig
+from .speed import SpeedConfig
+
+
+class ConfigError(ValueError):
+    """A configuration file is malformed (message meant for the user)."""
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 500
+    batch_size: int = 2000
+    steps_per_epoch: int = 5
+    lr: float = 5e-4
+    weight_decay: float = 0.1
+    #: divide each step's loss by the previous epoch's mean loss (the demo)
+    normalise_loss: bool = True
+    #: restore the best of the last ``rollback_keep`` states when the epoch loss jumps by rollback_ratio
+    rollback: bool = True
+    rollback_ratio: float = 1.2
+    rollback_keep: int = 5
+    device: str = "cpu"
+    threads: int | None = None  # None: all cores
+    seed: int = 0
+    #: log the error against fast marching every N epochs (0 = never; costs one grid solve)
+    eval_every: int = 0
+    eval_grid: int = 64
+    #: stop early once the logged relative error against fast marching is below this
+    target_rel_error: float | None = None
+    #: stop after this many seconds of training (None = run all epochs)
+    time_budget_s: float | None = None
+
+
+@dataclass
+class RunConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    speed: SpeedConfig = field(default_factory=SpeedConfig)
+    samples: SampleConfig = field(default_factory=SampleConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None, base: "RunConfig | None" = None) -> "RunConfig":
+        """Overlay ``d`` (nested sections) on ``base`` (default: RunConfig())."""
+        cfg = base or cls()
+        if d is None:
+            return cfg
+        if not isinstance(d, dict):
+            raise ConfigError("a config must be a mapping of sections (model, loss, speed, samples, train)")
+        out = {}
+        for f in dataclasses.fields(cls):
+            section = getattr(cfg, f.name)
+            vals = d.get(f.name) or {}
+            if not isinstance(vals, dict):
+                raise ConfigError(f"config section {f.name!r} must be a mapping")
+            names = {x.name for x in dataclasses.fields(section)}
+            unknown = sorted(set(vals) - names)
+            if unknown:
+                raise ConfigError(f"unknown key(s) in config section {f.name!r}: {', '.join(unknown)}")
+            out[f.name] = dataclasses.replace(section, **vals)
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ConfigError(f"unknown config section(s): {', '.join(unknown)}")
+        return cls(**out)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, base: "RunConfig | None" = None) -> "RunConfig":
+        try:
+            text = Path(path).read_text()
+        except OSError as e:
+            raise ConfigError(f"cannot read config {path}: {e.strerror or e}") from None
+        try:
+            d = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+        try:
+            return cls.from_dict(d, base)
+        except TypeError as e:
+            raise ConfigError(f"config {path}: {e}") from None
+
+
+def defaults_for_kind(kind: str, dof: int) -> RunConfig:
+    """Settings that work per scene kind (the paper's and demo's where they exist)."""
+    cfg = RunConfig()
+    if kind == "maze":
+        cfg.speed = SpeedConfig(reshape_a=None)
+        cfg.loss.td_step = 0.02
+    elif kind == "indoor":
+        cfg.loss.td_step = 0.02
+    elif kind == "arm":
+        cfg.model.sigma = 0.2
+        cfg.model.scale = 0.1
+        cfg.loss.td_step = 0.005
+        cfg.loss.w_normal = 2e-4
+        cfg.speed.safety_margin = 0.01
+    return cfg

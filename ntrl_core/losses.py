@@ -1,0 +1,111 @@
+"""The NTRL losses: Eikonal L_E, temporal difference L_TD, normal alignment L_N, the causality
+weight L_C, and the P-NTFields viscosity term; each switchable for ablations.
+
+L = mean_batch[(w_E L_E + w_TD L_TD + w_N L_N) * exp(-lambda_C T)]
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .model.timefield import TimeField
+
+
+@dataclass
+class Batch:
+    """Training pairs with precomputed ground truth. Shapes: q (B, dof), s (B,), n (B, dof)."""
+
+    qs: Tensor
+    qg: Tensor
+    ss: Tensor  # S*(q_s)
+    sg: Tensor  # S*(q_g)
+    ns: Tensor  # unit clearance normal at q_s
+    ng: Tensor
+
+    def to(self, device: torch.device | str) -> "Batch":
+        return Batch(*(getattr(self, k).to(device) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+
+
+@dataclass
+class LossConfig:
+    eikonal: bool = True
+    td: bool = True
+    normal: bool = True
+    causality: bool = True
+    w_eikonal: float = 1e-2
+    w_td: float = 1e-3
+    w_normal: float = 1e-3
+    lambda_c: float = 0.5
+    td_step: float = 0.02  # unit lengths (arms: 0.005)
+    #: P-NTFields viscosity epsilon (0 = off): S* (|grad T| - eps Lap T) = 1
+    viscosity: float = 0.0
+    #: the normal term's weight is (normal_offset - S*): 1.001 in the demo, so it never vanishes
+    normal_offset: float = 1.001
+
+
+def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: float = 1e-2) -> Tensor:
+    """Unbiased (Hutchinson) finite-difference Laplacian of T in q_s (which=0) or q_g (which=1):
+    dof * v^T H v along one random unit direction v per sample."""
+    v = torch.randn_like(qs)
+    v = v / v.norm(dim=-1, keepdim=True)
+    q = qs if which == 0 else qg
+    qp, qm = q + h * v, q - h * v
+    pairs = (torch.cat([qp, qm, q]), torch.cat([qg] * 3)) if which == 0 else (torch.cat([qs] * 3), torch.cat([qp, qm, q]))
+    t = model(*pairs, ctx).reshape(3, -1)
+    return qs.shape[1] * (t[0] + t[1] - 2 * t[2]) / (h * h)
+
+
+def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
+              ctx: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+    """-> (scalar loss, per-term detached means for logging: tensors, so no sync here). lower/upper: (dof,) unit bounds."""
+    t, gs, gg, fs, fg = model.time_grad_embed(batch.qs, batch.qg, ctx)
+    zero = torch.zeros_like(t)
+    total = zero
+    parts: dict[str, Tensor] = {}
+    ngs, ngg = gs.norm(dim=-1), gg.norm(dim=-1)
+
+    if cfg.eikonal:
+        if cfg.viscosity > 0:
+            lap_s = _laplacian_fd(model, batch.qs, batch.qg, 0, ctx)
+            lap_g = _laplacian_fd(model, batch.qs, batch.qg, 1, ctx)
+            es = (batch.ss * (ngs - cfg.viscosity * lap_s)).clamp_min(1e-8)
+            eg = (batch.sg * (ngg - cfg.viscosity * lap_g)).clamp_min(1e-8)
+        else:
+            es, eg = batch.ss * ngs, batch.sg * ngg
+        le = (torch.sqrt(es + 1e-12) - 1) ** 2 + (torch.sqrt(eg + 1e-12) - 1) ** 2
+        parts["eikonal"] = le
+        total = total + cfg.w_eikonal * le
+
+    if cfg.td:
+        h = cfg.td_step
+        with torch.no_grad():
+            # one step of length h along the current optimal policy u* = -grad T / |grad T|
+            qs1 = torch.clamp(batch.qs - h * gs / ngs.clamp_min(1e-8)[:, None], lower, upper)
+            qg1 = torch.clamp(batch.qg - h * gg / ngg.clamp_min(1e-8)[:, None], lower, upper)
+            b = t.shape[0]
+            f1 = model.embed(torch.cat([qs1, qg1]), ctx)
+            ts1 = model.time_from_embeddings(qs1, batch.qg, f1[:b], fg.detach())
+            tg1 = model.time_from_embeddings(batch.qs, qg1, fs.detach(), f1[b:])
+            cost_s, cost_g = h / batch.ss, h / batch.sg
+            # a step that would overshoot the other end teaches nothing sound
+            ms, mg = (t > cost_s).float(), (t > cost_g).float()
+        ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2
+        parts["td"] = ltd
+        total = total + cfg.w_td * ltd
+
+    if cfg.normal:
+        ln = (cfg.normal_offset - batch.ss) * ((batch.ss[:, None] * gs + batch.ns) ** 2).sum(-1) + (
+            cfg.normal_offset - batch.sg
+        ) * ((batch.sg[:, None] * gg + batch.ng) ** 2).sum(-1)
+        parts["normal"] = ln
+        total = total + cfg.w_normal * ln
+
+    if cfg.causality:
+        # a weight, not a target: without the detach the optimiser would just inflate T
+        total = total * torch.exp(-cfg.lambda_c * t.detach())
+
+    logs = {k: v.detach().mean() for k, v in parts.items()}
+    logs["T_mean"] = t.detach().mean()
+    return total.mean(), logs

@@ -1,0 +1,174 @@
+"""The time field T(q_s, q_g): metric models D(f(q_s), f(q_g)) and the NTFields factorised model.
+
+f = final linear o PirateNet trunk o [cross attention with cloud tokens] o Fourier features.
+``time_and_grad`` returns T and both input gradients from one tangent-carrying forward pass
+(no double backward), keeping the graph for the loss's ordinary backward.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .encoder import CrossAttention, PointCloudEncoder
+from .fourier import FourierFeatures
+from .metrics import make_metric
+from .pirate import PirateTrunk
+
+
+@dataclass
+class ModelConfig:
+    #: "metric": T = D(f(q_s), f(q_g)); "ntf": NTFields' T = |q_s - q_g| / tau(q_s, q_g)
+    kind: str = "metric"
+    metric: str = "l1linf"  # l1linf | euclidean | iqe | pqe | mrn | deepnorm
+    n_freq: int = 128
+    sigma: float = 1.0
+    truncate: float | None = 2.0
+    width: int = 256
+    blocks: int = 2
+    latent: int = 256  # a x b = 16 x 16
+    scale: float = 0.2  # c: 0.2 point robots, 0.1 arms
+    #: condition on an obstacle point cloud (the paper's generalising model)
+    point_cloud: bool = False
+    tokens: int = 64
+    token_dim: int = 128
+    heads: int = 4
+    seed: int = 0
+
+
+class TimeField(nn.Module):
+    """T(q_s, q_g) in unit coordinates. q: (B, dof). ``ctx`` = cloud tokens (M, C) or None."""
+
+    def __init__(self, dof: int, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or ModelConfig()
+        self.dof = dof
+        torch.manual_seed(cfg.seed)  # weight init; the Fourier matrix has its own generator
+        self.fourier = FourierFeatures(dof, cfg.n_freq, cfg.sigma, cfg.truncate, seed=cfg.seed)
+        fin = self.fourier.out_dim
+        self.encoder = PointCloudEncoder(dof, cfg.tokens, token_dim=cfg.token_dim) if cfg.point_cloud else None
+        self.attention = CrossAttention(fin, cfg.token_dim, cfg.heads) if cfg.point_cloud else None
+        self.trunk = PirateTrunk(fin, cfg.width, cfg.blocks, cfg.latent)
+        if cfg.kind == "metric":
+            self.metric = make_metric(cfg.metric, cfg.latent, cfg.scale)
+            self.tau = None
+        elif cfg.kind == "ntf":
+            self.metric = None
+            self.tau = nn.Sequential(nn.Linear(2 * cfg.latent, cfg.width), nn.SiLU(), nn.Linear(cfg.width, 1))
+        else:
+            raise ValueError(f"unknown model kind {cfg.kind!r} (metric | ntf)")
+
+    # --- context --------------------------------------------------------------------------
+    def encode_cloud(self, cloud: Tensor | None) -> Tensor | None:
+        """cloud: (N, dof) unit coords -> tokens (M, C); None for unconditioned models."""
+        if self.encoder is None:
+            return None
+        if cloud is None:
+            raise ValueError("this model is conditioned on a point cloud: pass one")
+        return self.encoder(cloud)
+
+    # --- embedding ------------------------------------------------------------------------
+    def embed(self, q: Tensor, ctx: Tensor | None = None) -> Tensor:
+        """q: (B, dof) -> f(q): (B, latent)."""
+        x = self.fourier(q)
+        if self.attention is not None:
+            x = self.attention(x, ctx)
+        return self.trunk(x)
+
+    def embed_tangent(self, q: Tensor, ctx: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """q: (B, dof) -> (f (B, latent), df/dq (B, dof, latent))."""
+        x, tx = self.fourier.forward_tangent(q)
+        if self.attention is not None:
+            x, tx = self.attention.forward_tangent(x, tx, ctx)
+        return self.trunk.forward_tangent(x, tx)
+
+    # --- time -----------------------------------------------------------------------------
+    def time_from_embeddings(self, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor) -> Tensor:
+        """(..., dof) configurations and their (..., latent) embeddings -> T (...)."""
+        if self.metric is not None:
+            return self.metric(fs, fg)
+        sym = torch.cat([torch.maximum(fs, fg), torch.minimum(fs, fg)], dim=-1)
+        tau = torch.sigmoid(self.tau(sym).squeeze(-1)).clamp_min(1e-4)
+        dist = torch.sqrt(((qs - qg) ** 2).sum(-1) + 1e-8)
+        return dist / tau
+
+    def forward(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None) -> Tensor:
+        """qs, qg: (B, dof) -> T: (B,)."""
+        f = self.embed(torch.cat([qs, qg]), ctx)
+        b = qs.shape[0]
+        return self.time_from_embeddings(qs, qg, f[:b], f[b:])
+
+    def time_and_grad(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """-> (T (B,), dT/dq_s (B, dof), dT/dq_g (B, dof)); differentiable w.r.t. the weights."""
+        return self.time_grad_embed(qs, qg, ctx)[:3]
+
+    def time_grad_embed(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None
+                        ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """-> (T, dT/dq_s, dT/dq_g, f(q_s), f(q_g)): the gradients from one tangent-carrying pass."""
+        b = qs.shape[0]
+        if self.metric is None:
+            return self.time_and_grad_autograd(qs, qg, ctx, with_embeddings=True)
+        f, tf = self.embed_tangent(torch.cat([qs, qg]), ctx)
+        fs, fg = f[:b], f[b:]
+        if hasattr(self.metric, "analytic_grad"):
+            t, gx, gy = self.metric.analytic_grad(fs, fg)
+        else:
+            with torch.enable_grad():
+                xs, xg = fs, fg
+                if not xs.requires_grad:  # evaluation without weight gradients
+                    xs, xg = fs.detach().requires_grad_(), fg.detach().requires_grad_()
+                t = self.metric(xs, xg)
+                gx, gy = torch.autograd.grad(t.sum(), (xs, xg), create_graph=torch.is_grad_enabled())
+        gs = torch.einsum("bkf,bf->bk", tf[:b], gx)
+        gg = torch.einsum("bkf,bf->bk", tf[b:], gy)
+        return t, gs, gg, fs, fg
+
+    def time_and_grad_autograd(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None,
+                               with_embeddings: bool = False):
+        """Reference path: input gradients by autograd (create_graph=True: a double backward
+        when the loss is differentiated). Used by NTF models and to check the tangent path."""
+        with torch.enable_grad():
+            qs_ = qs.detach().requires_grad_(True)
+            qg_ = qg.detach().requires_grad_(True)
+            f = self.embed(torch.cat([qs_, qg_]), ctx)
+            b = qs.shape[0]
+            t = self.time_from_embeddings(qs_, qg_, f[:b], f[b:])
+            gs, gg = torch.autograd.grad(t.sum(), (qs_, qg_), create_graph=True)
+        if with_embeddings:
+            return t, gs, gg, f[:b], f[b:]
+        return t, gs, gg
+
+
+class FieldCostToGo:
+    """A trained TimeField as the planners' CostToGo: the goals' embeddings are computed once."""
+
+    def __init__(self, model: TimeField, ctx: Tensor | None = None) -> None:
+        self.model = model.eval()
+        self.dof = model.dof
+        self.ctx = ctx
+        self.goals: Tensor | None = None
+        self.fg: Tensor | None = None
+
+    @torch.inference_mode()
+    def set_goals(self, goals: Tensor) -> None:
+        self.goals = goals.detach().float()
+        self.fg = self.model.embed(self.goals, self.ctx)
+
+    @torch.inference_mode()
+    def time(self, x: Tensor) -> Tensor:
+        p, k, d = x.shape
+        fx = self.model.embed(x.reshape(p * k, d).float(), self.ctx).reshape(p, k, -1)
+        g = self.goals[:, None, :].expand(p, k, d)
+        return self.model.time_from_embeddings(x, g, fx, self.fg[:, None, :].expand_as(fx))
+
+    def time_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        m = self.model
+        x = x.float()
+        if m.metric is not None and hasattr(m.metric, "analytic_grad"):
+            with torch.inference_mode():
+                fx, tf = m.embed_tangent(x, self.ctx)
+                t, gx, _ = m.metric.analytic_grad(fx, self.fg)
+                return t, torch.einsum("bkf,bf->bk", tf, gx)
+        t, gs, _ = m.time_and_grad_autograd(x, self.goals, self.ctx)
+        return t.detach(), gs.detach()

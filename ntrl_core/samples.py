@@ -1,0 +1,132 @@
+"""Training pairs: starts near obstacles (d_min < d < d_max, as the paper's demo) plus a uniform
+share, goals along random directions; S* and clearance normals precomputed and cached on disk
+keyed by the scene's geometry, so a second run starts at once."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .losses import Batch
+from .robot import Robot
+from .speed import SpeedField
+
+
+@dataclass
+class SampleConfig:
+    n_pairs: int = 100_000
+    #: share of starts drawn from the near-obstacle band d_min < d < d_max (rest uniform)
+    near_fraction: float = 0.5
+    #: goal = start + direction * U(0, goal_radius); None = sqrt(dof) (the demo)
+    goal_radius: float | None = None
+    seed: int = 0
+    #: where cached samples live; None = $NTRL_CACHE or ~/.cache/ntrl
+    cache_dir: str | None = None
+
+
+def default_cache_dir() -> Path:
+    env = os.environ.get("NTRL_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ntrl"
+
+
+def geometry_fingerprint(robot: Robot, n: int = 4096) -> str:
+    """A hash of the robot's exact clearance at fixed probe points: equal geometry, equal key,
+    whatever file the scene came from."""
+    rng = np.random.default_rng(12345)
+    q = rng.uniform(robot.lower, robot.upper, size=(n, robot.dof))
+    d = np.round(robot.exact_clearance(q), 7)
+    h = hashlib.sha256()
+    h.update(np.round(np.concatenate([robot.lower, robot.upper]), 9).tobytes())
+    h.update(d.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _uniform(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
+    return rng.uniform(lo, hi, size=(n, len(lo)))
+
+
+def _near_band(robot: Robot, speed: SpeedField, rng: np.random.Generator, n: int) -> np.ndarray:
+    lo, hi = robot.lower, robot.upper
+    d_min, d_max = speed.cfg.d_min, speed.cfg.d_max
+    out, have = [], 0
+    for _ in range(200):
+        q = _uniform(rng, lo, hi, max(8 * (n - have), 4096))
+        with torch.no_grad():
+            d = robot.clearance(torch.from_numpy(q)).numpy()
+        q = q[(d > d_min) & (d < d_max)]
+        out.append(q)
+        have += len(q)
+        if have >= n:
+            break
+    q = np.concatenate(out) if out else np.zeros((0, len(lo)))
+    if len(q) < n:  # a scene with little obstacle surface: fill up uniformly
+        q = np.concatenate([q, _uniform(rng, lo, hi, n - len(q))])
+    return q[:n]
+
+
+def _goals(rng: np.random.Generator, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+    goals = np.empty_like(starts)
+    todo = np.arange(len(starts))
+    for _ in range(100):
+        v = rng.normal(size=(len(todo), starts.shape[1]))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        g = starts[todo] + v * rng.uniform(0, radius, size=(len(todo), 1))
+        ok = np.all((g >= lo) & (g <= hi), axis=1)
+        goals[todo[ok]] = g[ok]
+        todo = todo[~ok]
+        if len(todo) == 0:
+            return goals
+    goals[todo] = _uniform(rng, lo, hi, len(todo))
+    return goals
+
+
+def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
+    """All n_pairs training pairs (float32 tensors), from the cache when present."""
+    key_src = json.dumps({"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
+                          "samples": {k: v for k, v in asdict(cfg).items() if k != "cache_dir"}},
+                         sort_keys=True)
+    key = hashlib.sha256(key_src.encode()).hexdigest()[:20]
+    cache = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir()
+    path = cache / f"samples-{key}.npz"
+    if path.exists():
+        try:
+            z = np.load(path)
+            return Batch(*(torch.from_numpy(z[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+        except (OSError, ValueError, KeyError):
+            pass  # a damaged cache entry is simply rebuilt
+    rng = np.random.default_rng(cfg.seed)
+    lo, hi = robot.lower, robot.upper
+    n_near = int(round(cfg.near_fraction * cfg.n_pairs))
+    starts = np.concatenate([_near_band(robot, speed, rng, n_near), _uniform(rng, lo, hi, cfg.n_pairs - n_near)])
+    rng.shuffle(starts)
+    radius = cfg.goal_radius if cfg.goal_radius is not None else float(np.sqrt(robot.dof))
+    goals = _goals(rng, starts, lo, hi, radius)
+    # half the pairs swap ends so the near-obstacle band feeds both arguments symmetrically
+    swap = rng.random(len(starts)) < 0.5
+    starts[swap], goals[swap] = goals[swap], starts[swap].copy()
+    arrays = {"qs": starts, "qg": goals}
+    for name, q in (("s", starts), ("g", goals)):
+        ss, ns = [], []
+        for chunk in np.array_split(q, max(1, len(q) // 20000)):
+            s, n = speed.speed_and_normal(torch.from_numpy(chunk))
+            ss.append(s.numpy())
+            ns.append(n.numpy())
+        arrays["s" + name] = np.concatenate(ss)
+        arrays["n" + name] = np.concatenate(ns)
+    arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # caching is an optimisation; a read-only home must not stop training
+    return Batch(*(torch.from_numpy(arrays[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
