@@ -1,4 +1,28 @@
 """Planners over a learned time field, plus the classical planners used as fallback and baselines."""
 from .base import Planner, PlanResult
+from .common import MarchConfig, check_problem
+from .cost import CostToGo, EuclideanCostToGo
+from .fallback import FallbackPlanner, TGuidedRRT, TGuidedRRTConfig
+from .gradient import GradientConfig, GradientPlanner
+from .mppi import MPPIConfig, MPPIPlanner
+from .shortcut import ShortcutConfig, resample_path, segments_clear, shortcut_path
 
-__all__ = ["Planner", "PlanResult"]
+__all__ = [
+    "CostToGo",
+    "EuclideanCostToGo",
+    "FallbackPlanner",
+    "GradientConfig",
+    "GradientPlanner",
+    "MPPIConfig",
+    "MPPIPlanner",
+    "MarchConfig",
+    "PlanResult",
+    "Planner",
+    "ShortcutConfig",
+    "TGuidedRRT",
+    "TGuidedRRTConfig",
+    "check_problem",
+    "resample_path",
+    "segments_clear",
+    "shortcut_path",
+]

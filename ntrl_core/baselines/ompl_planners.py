@@ -1,0 +1,256 @@
+"""Sampling-based baselines through the OMPL 2.x Python bindings (the ``ompl`` PyPI wheels).
+
+Facts about these bindings (ompl 2.0.1, nanobind): ``from ompl import base as ob, geometric as
+og, util as ou``; ``og.RRTConnect``, ``og.PRM``, ``og.PRMstar``, ``og.RRTstar``, ... exist, but
+**LazyPRM is not bound** (asking for "lazyprm" raises ValueError). Python callables work as state
+validity checkers, and ``ob.MotionValidator`` can be subclassed in Python. ``ou.RNG.setSeed``
+seeds OMPL's global RNG (it must be called before the first RNG is created, so the seed only
+takes effect once per process: tests seed early; repeated runs in one process differ).
+
+Motion checking. By default (``resolution=None``) motions are checked by a Python motion
+validator that *certifies* each segment exactly, walking it in steps of the clearance (the same
+sphere tracing as ``validate_path``), so OMPL and our judge agree. With ``resolution=f`` OMPL's
+discrete checker is used instead, sampling states every f x (maximum extent of the space) along a
+motion — faster per motion but not exact. Either way the final path is judged by
+``validate_path``; a path that fails is re-simplified once at a 10x finer resolution and, if it
+still fails, reported as a failure.
+
+PRM keeps its roadmap between queries on the same planner object (``clearQuery`` between
+queries, which is how PRM is meant to be used): the first query pays for roadmap construction,
+later ones only grow it as needed within their time limit. ``info["roadmap_vertices"]`` reports
+its size.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..planners.base import PlanResult
+from ..robot import Robot
+from ..validate import path_length, validate_path
+
+try:  # the wheels are optional for the rest of ntrl_core
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+except ImportError:  # pragma: no cover - exercised only without the wheels
+    ob = og = ou = None
+
+ALGORITHMS = ("rrtconnect", "prm", "prmstar", "rrtstar")
+_seeded = False
+
+
+def seed_ompl(seed: int) -> bool:
+    """Seed OMPL's global RNG; only the first call in a process has an effect. Returns if it did."""
+    global _seeded
+    if ou is None or _seeded:
+        return False
+    ou.RNG.setSeed(max(int(seed), 1))  # OMPL rejects 0
+    _seeded = True
+    return True
+
+
+def _segment_free(robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float, max_steps: int = 100_000) -> bool:
+    """Exact check of the straight segment a -> b (dof,) by sphere tracing on the clearance."""
+    L = max(robot.lipschitz, 1e-12)
+    d = b - a
+    n = float(np.linalg.norm(d))
+    t = 0.0
+    for _ in range(max_steps):
+        q = a + (t / n) * d if n > 0 else a
+        c = float(robot.exact_clearance(q[None])[0])
+        if c <= min_clearance:
+            return False
+        if t >= n:
+            return True
+        t = min(t + c / L, n)
+    return False
+
+
+if ob is not None:
+
+    class _ExactMotionValidator(ob.MotionValidator):
+        """Certified straight-line motion check (see module docstring)."""
+
+        def __init__(self, si, robot: Robot, min_clearance: float) -> None:
+            super().__init__(si)
+            self._robot = robot
+            self._min = min_clearance
+            self._dof = robot.dof
+
+        def checkMotion(self, s1, s2) -> bool:
+            a = np.array([s1[i] for i in range(self._dof)])
+            b = np.array([s2[i] for i in range(self._dof)])
+            return _segment_free(self._robot, a, b, self._min)
+
+
+class OMPLPlanner:
+    """RRTConnect / PRM (and PRM*, RRT*) in the robot's unit configuration space.
+
+    State validity: robot.exact_clearance(q) > min_clearance (a Python callback). Timing
+    (``planning_time_s``) covers setup of the query, solve and simplification.
+
+    algorithm: "rrtconnect" | "prm" | "prmstar" | "rrtstar" ("lazyprm" is not bound: ValueError).
+    simplify: run ``SimpleSetup.simplifySolution`` (at most 1 s, within the time limit).
+    resolution: None for exact certified motion checks; else OMPL's discrete check at this
+    fraction of the space's maximum extent. seed: OMPL's global seed (first use per process).
+    range_: the tree planners' maximum extension length (OMPL's default when None).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        algorithm: str = "rrtconnect",
+        simplify: bool = True,
+        resolution: float | None = None,
+        min_clearance: float = 1e-6,
+        seed: int | None = 1,
+        range_: float | None = None,
+    ) -> None:
+        if ob is None:
+            raise ImportError("the ompl wheels are not installed (pip install ompl)")
+        algo = algorithm.lower()
+        if algo == "lazyprm":
+            raise ValueError("LazyPRM is not available in the OMPL 2.x Python bindings (ompl wheels)")
+        if algo not in ALGORITHMS:
+            raise ValueError(f"unknown OMPL algorithm {algorithm!r}; choose one of {ALGORITHMS}")
+        if seed is not None:
+            seed_ompl(seed)
+        ou.setLogLevel(ou.LOG_ERROR)
+        self.robot = robot
+        self.algorithm = algo
+        self.name = algo
+        self.simplify = simplify
+        self.resolution = resolution
+        self.min_clearance = min_clearance
+        self.dof = int(robot.dof)
+        self._range = range_
+        self._build()
+
+    def _build(self) -> None:
+        dof = self.dof
+        self.space = ob.RealVectorStateSpace(dof)
+        bounds = ob.RealVectorBounds(dof)
+        for i in range(dof):
+            bounds.setLow(i, float(self.robot.lower[i]))
+            bounds.setHigh(i, float(self.robot.upper[i]))
+        self.space.setBounds(bounds)
+        self.si = ob.SpaceInformation(self.space)
+        robot, margin = self.robot, self.min_clearance
+
+        def valid(s) -> bool:
+            q = np.array([[s[i] for i in range(dof)]])
+            return bool(robot.exact_clearance(q)[0] > margin)
+
+        self._valid = valid  # keep the callback alive as long as the planner
+        self.si.setStateValidityChecker(valid)
+        if self.resolution is None:
+            self._mv = _ExactMotionValidator(self.si, robot, margin)
+            self.si.setMotionValidator(self._mv)
+        else:
+            self.si.setStateValidityCheckingResolution(float(self.resolution))
+        self.si.setup()
+        self.ss = og.SimpleSetup(self.si)
+        if self.algorithm == "rrtconnect":
+            self.planner = og.RRTConnect(self.si)
+        elif self.algorithm == "rrtstar":
+            self.planner = og.RRTstar(self.si)
+        elif self.algorithm == "prmstar":
+            self.planner = og.PRMstar(self.si)
+        else:
+            self.planner = og.PRM(self.si)
+        if self._range is not None and hasattr(self.planner, "setRange"):
+            self.planner.setRange(float(self._range))
+        self.ss.setPlanner(self.planner)
+        self._roadmap = self.algorithm in ("prm", "prmstar")
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _state(self, q: np.ndarray):
+        s = self.space.allocState()
+        for i in range(self.dof):
+            s[i] = float(q[i])
+        return s
+
+    def _to_array(self, path) -> np.ndarray:
+        return np.array([[s[i] for i in range(self.dof)] for s in path.getStates()], dtype=np.float64).reshape(-1, self.dof)
+
+    def _check_input(self, q: np.ndarray, what: str) -> str | None:
+        if q.shape != (self.dof,):
+            return f"{what} must have {self.dof} coordinates, got shape {q.shape}"
+        if not np.all(np.isfinite(q)):
+            return f"{what} has non-finite coordinates"
+        if np.any(q < self.robot.lower) or np.any(q > self.robot.upper):
+            return f"{what} {q.tolist()} is outside the bounds"
+        if not float(self.robot.exact_clearance(q[None])[0]) > self.min_clearance:
+            return f"{what} {q.tolist()} is in collision"
+        return None
+
+    # --- planning -----------------------------------------------------------------------------
+    def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = 30.0) -> PlanResult:
+        """start, goal: (dof,) unit coordinates -> PlanResult(planner=self.algorithm).
+
+        Invalid inputs give success=False with an error, never an exception.
+        """
+        t0 = time.perf_counter()
+        time_limit = 30.0 if time_limit is None else float(time_limit)
+        empty = np.zeros((0, self.dof))
+        try:
+            start = np.asarray(start, dtype=np.float64).reshape(-1)
+            goal = np.asarray(goal, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as e:
+            return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=f"bad input: {e}")
+        for q, what in ((start, "start"), (goal, "goal")):
+            err = self._check_input(q, what)
+            if err:
+                return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=err)
+
+        if self._roadmap:
+            self.planner.clearQuery()  # keep the roadmap, forget the last start/goal
+        else:
+            self.ss.clear()
+        self.ss.getProblemDefinition().clearSolutionPaths()
+        self.ss.setStartAndGoalStates(self._state(start), self._state(goal))
+        status = self.ss.solve(max(time_limit - (time.perf_counter() - t0), 1e-3))
+        info: dict = {"status": str(status)}
+        if self._roadmap:
+            info["roadmap_vertices"] = int(self.planner.milestoneCount())
+        if not self.ss.haveExactSolutionPath():
+            return PlanResult(False, empty, time.perf_counter() - t0, self.name,
+                              error=f"ompl {self.algorithm}: no exact solution ({status})", info=info)
+        raw = self._to_array(self.ss.getSolutionPath())
+        info["raw_length"] = path_length(raw)
+        info["raw_states"] = len(raw)
+        path = raw
+        if self.simplify:
+            remaining = max(time_limit - (time.perf_counter() - t0), 0.0)
+            self.ss.simplifySolution(min(remaining, 1.0))
+            path = self._to_array(self.ss.getSolutionPath())
+        v = validate_path(self.robot, path, min_clearance=self.min_clearance)
+        if not v.valid and self.resolution is not None:
+            path, v = self._resimplify(raw)
+            info["resimplified"] = True
+        elapsed = time.perf_counter() - t0
+        info["min_clearance"] = v.min_clearance
+        if not v.valid:
+            return PlanResult(False, path, elapsed, self.name,
+                              error=f"ompl {self.algorithm} path failed validation: {v.reason}", info=info)
+        # OMPL's endpoints are our start/goal up to float noise; pin them exactly.
+        path[0], path[-1] = start, goal
+        return PlanResult(True, path, elapsed, self.name, length=path_length(path), info=info)
+
+    def _resimplify(self, raw: np.ndarray):
+        """Re-check the raw path with a 10x finer discrete motion checker and simplify again."""
+        fine = OMPLPlanner(self.robot, "rrtconnect", simplify=False, resolution=self.resolution / 10.0,
+                           min_clearance=self.min_clearance, seed=None)
+        p = og.PathGeometric(fine.si)
+        for q in raw:
+            p.append(fine._state(q))
+        if self.simplify:
+            og.PathSimplifier(fine.si).simplifyMax(p)
+        path = fine._to_array(p)
+        return path, validate_path(self.robot, path, min_clearance=self.min_clearance)
+
+    def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = 30.0) -> list[PlanResult]:
+        """starts, goals: (P, dof) -> P results; time_limit applies to each query."""
+        return [self.plan(s, g, time_limit) for s, g in zip(np.asarray(starts), np.asarray(goals))]

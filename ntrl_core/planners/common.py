@@ -1,0 +1,247 @@
+"""Helpers shared by the planners: input checks, the batched march towards the goals, finishing.
+
+``march`` is the loop both field planners run: all problems advance together, one batched step
+per iteration; each iteration also tries to join the goal with a straight segment that the
+(torch) clearance certifies, and finished problems leave the batch so the cost does not grow.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..robot import Robot
+from ..validate import path_length, validate_path
+from .base import PlanResult
+from .cost import CostToGo
+from .shortcut import ShortcutConfig, shortcut_path
+
+
+def check_problem(robot: Robot, start: np.ndarray, goal: np.ndarray) -> tuple[str | None, np.ndarray, np.ndarray]:
+    """Check one start/goal pair. Returns (error or None, start (dof,), goal (dof,)) as float64."""
+    out = []
+    for name, q in (("start", start), ("goal", goal)):
+        try:
+            a = np.asarray(q, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            return f"{name} is not numeric", np.zeros(robot.dof), np.zeros(robot.dof)
+        out.append(a)
+    s, g = out
+    for name, a in (("start", s), ("goal", g)):
+        if a.shape != (robot.dof,):
+            return f"{name} must have length {robot.dof}, got {a.size}", s, g
+        if not np.all(np.isfinite(a)):
+            return f"{name} has non-finite coordinates", s, g
+        if np.any(a < robot.lower - 1e-9) or np.any(a > robot.upper + 1e-9):
+            return f"{name} is out of bounds", s, g
+    c = robot.exact_clearance(np.stack([s, g]))
+    if c[0] <= 0:
+        return "start is in collision", s, g
+    if c[1] <= 0:
+        return "goal is in collision", s, g
+    return None, s, g
+
+
+def check_batch(robot: Robot, starts, goals) -> tuple[list[str | None], np.ndarray, np.ndarray]:
+    """starts, goals: (P, dof) (or anything array-like). Returns (errors [P], starts, goals) float64.
+
+    A malformed batch (different counts, not 2-D) gives one error per problem instead of raising.
+    """
+    try:
+        S = np.asarray(starts, dtype=np.float64)
+        G = np.asarray(goals, dtype=np.float64)
+    except (TypeError, ValueError):
+        return ["starts/goals are not numeric"], np.zeros((1, robot.dof)), np.zeros((1, robot.dof))
+    if S.ndim == 1:
+        S = S[None]
+    if G.ndim == 1:
+        G = G[None]
+    P = max(len(S), len(G))
+    if S.ndim != 2 or G.ndim != 2 or len(S) != len(G):
+        z = np.zeros((P, robot.dof))
+        return [f"starts and goals must both be (P, {robot.dof})"] * P, z, z.copy()
+    errors: list[str | None] = []
+    S2 = np.zeros((P, robot.dof))
+    G2 = np.zeros((P, robot.dof))
+    for p in range(P):
+        err, s, g = check_problem(robot, S[p], G[p])
+        errors.append(err)
+        if err is None:
+            S2[p], G2[p] = s, g
+    return errors, S2, G2
+
+
+def error_result(planner: str, error: str, start, t0: float) -> PlanResult:
+    try:
+        path = np.asarray(start, dtype=np.float64).reshape(1, -1)
+    except (TypeError, ValueError):
+        path = np.zeros((0, 0))
+    return PlanResult(False, path, time.perf_counter() - t0, planner, error=error, info={"input_error": True})
+
+
+def finish_path(
+    robot: Robot,
+    path: np.ndarray,
+    planner: str,
+    planning_time_s: float,
+    shortcut: ShortcutConfig | None,
+    info: dict | None = None,
+    rng: np.random.Generator | None = None,
+) -> PlanResult:
+    """Shortcut (optional) then certify a path. path: (N, dof) from start to goal."""
+    info = dict(info or {})
+    t0 = time.perf_counter()
+    raw_len = path_length(path)
+    info["raw_length"] = raw_len
+    info["raw_vertices"] = len(path)
+    if shortcut is not None:
+        path = shortcut_path(robot, path, shortcut, rng=rng)
+    v = validate_path(robot, path)
+    info["min_clearance"] = v.min_clearance
+    dt = planning_time_s + time.perf_counter() - t0
+    if not v.valid:
+        return PlanResult(False, path, dt, planner, error=f"path failed validation: {v.reason}",
+                          length=path_length(path), info=info)
+    return PlanResult(True, path, dt, planner, length=path_length(path), info=info)
+
+
+@dataclass
+class MarchConfig:
+    """Settings shared by the field planners' batched loop (unit coordinates)."""
+
+    max_iters: int = 200
+    #: try the straight join to the goal only within this distance (inf: always)
+    connect_radius: float = math.inf
+    #: clearance samples along a join; a join counts when every sample's clearance exceeds
+    #: max(connect_margin, half the sample spacing), which certifies it for an L=1 robot
+    connect_samples: int = 32
+    connect_margin: float = 2e-3
+    #: clearance below which a rollout / step is penalised or refused
+    margin: float = 2e-3
+    dtype: torch.dtype = torch.float32
+    device: str = "cpu"
+
+
+StepFn = Callable[[Tensor, Tensor, dict[str, Tensor], Tensor], Tensor]
+
+
+def clearance_of(robot: Robot, x: Tensor) -> Tensor:
+    """x: (..., dof) -> (...) robot clearance, no graph."""
+    shp = x.shape[:-1]
+    return robot.clearance(x.reshape(-1, x.shape[-1])).reshape(shp)
+
+
+def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig) -> tuple[Tensor, Tensor]:
+    """x, g: (P, dof) -> (joined (P,) bool, clearance at x (P,)).
+
+    joined: the straight segment x->g is certified by clearance samples (one clearance call).
+    """
+    n = cfg.connect_samples
+    s = torch.linspace(0.0, 1.0, n, dtype=x.dtype, device=x.device)
+    pts = x[:, None, :] + s[None, :, None] * (g - x)[:, None, :]  # (P, n, dof)
+    c = clearance_of(robot, pts)
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    half = (g - x).norm(dim=-1) / (2 * (n - 1))
+    need = torch.clamp(half * L, min=cfg.connect_margin)
+    near = (g - x).norm(dim=-1) <= cfg.connect_radius
+    return near & (c > need[:, None]).all(dim=1), c[:, 0]
+
+
+def march(
+    robot: Robot,
+    cost: CostToGo,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    step: StepFn,
+    state: dict[str, Tensor],
+    cfg: MarchConfig,
+    deadline: float,
+    goals_set: bool = False,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Run the batched loop. starts, goals: (P, dof) float64 (already checked).
+
+    step(x (A, dof), g (A, dof), state (tensors (A, ...)), free radius (A,) = clearance / L) -> x_new (A, dof)
+    advances the A active problems; ``state`` (e.g. MPPI's mean actions) is compacted with them.
+    goals_set: the caller already called cost.set_goals(goals) (saves re-embedding the goals).
+    Returns (paths [P] of (N_p, dof) float64, reached (P,) bool, iterations (P,), seconds (P,)).
+    """
+    t0 = time.perf_counter()
+    P, dof = starts.shape
+    dt, dev = cfg.dtype, cfg.device
+    X0 = torch.as_tensor(starts, dtype=dt, device=dev)
+    G = torch.as_tensor(goals, dtype=dt, device=dev)
+    # visited states, one record per iteration (no (P, max_iters) buffer: max_iters may be huge)
+    rec_idx: list[Tensor] = []
+    rec_x: list[Tensor] = []
+    reached = np.zeros(P, dtype=bool)
+    seconds = np.zeros(P)
+    idx = torch.arange(P, device=dev)
+    x, g = X0.clone(), G
+    if not goals_set:
+        cost.set_goals(g)
+    lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
+    hi = torch.as_tensor(robot.upper, dtype=dt, device=dev)
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    # no_grad, not inference_mode: goal embeddings made here may enter a gradient step later
+    with torch.no_grad():
+        for it in range(cfg.max_iters + 1):
+            # Try the straight join first: in free space this ends the problem at once.
+            done, c = joins_goal(robot, x, g, cfg)
+            if bool(done.any()):
+                d_idx = idx[done].cpu().numpy()
+                reached[d_idx] = True
+                seconds[d_idx] = time.perf_counter() - t0
+                keep = ~done
+                idx, x, g = idx[keep], x[keep], g[keep]
+                state = {k: v[keep] for k, v in state.items()}
+                c = c[keep]
+                if len(idx) == 0:
+                    break
+                cost.set_goals(g)
+            if it == cfg.max_iters or time.perf_counter() > deadline:
+                break
+            x = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
+            rec_idx.append(idx)
+            rec_x.append(x)
+    seconds[~reached] = time.perf_counter() - t0
+    if rec_idx:
+        I = torch.cat(rec_idx).cpu().numpy()
+        Xs = torch.cat(rec_x).double().cpu().numpy()
+        order = np.argsort(I, kind="stable")  # per problem, in iteration order
+        counts = np.bincount(I, minlength=P)
+        per = np.split(Xs[order], np.cumsum(counts)[:-1])
+    else:
+        counts = np.zeros(P, dtype=np.int64)
+        per = [np.zeros((0, dof))] * P
+    paths = []
+    for p in range(P):
+        path = np.concatenate([starts[p][None], per[p]])  # the exact start, not a float32 copy
+        if reached[p]:
+            path = np.concatenate([path, goals[p][None]], axis=0)
+        paths.append(path)
+    return paths, reached, counts, seconds
+
+
+def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: float) -> Tensor:
+    """(A,) bool: the step of length ``step`` from a point of free radius ``free`` to x_new (A, dof)
+    is certified: x_new keeps the margin and the two free balls together cover the segment."""
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    c = clearance_of(robot, x_new)
+    return (c > margin) & (step <= free + c / L)
+
+
+def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_goal: Tensor | None = None) -> Tensor:
+    """Free radius (A,) -> per-problem step bound (A,).
+
+    A step shorter than the free radius cannot collide, so free space takes long steps and tight
+    spots short ones; near the goal the bound shrinks to the distance left (no overshoot).
+    """
+    r = torch.clamp(gain * free, min=min_step, max=max_step)
+    if to_goal is not None:
+        r = torch.minimum(r, to_goal.clamp_min(1e-6))
+    return r

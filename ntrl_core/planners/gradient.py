@@ -1,0 +1,123 @@
+"""The paper's Ours-G: normalised gradient descent on the cost-to-go, batched over problems.
+
+x <- x - step * grad_x T / |grad_x T| with step = clamp(gain * clearance, min_step, max_step),
+so free space takes long steps; a problem ends once the straight segment to its goal is
+certified free, then the path is shortcut and validated.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..robot import Robot
+from .base import PlanResult
+from .common import (
+    MarchConfig,
+    check_batch,
+    error_result,
+    finish_path,
+    march,
+    safe_step,
+    step_limit,
+)
+from .cost import CostToGo
+from .shortcut import ShortcutConfig
+
+
+@dataclass
+class GradientConfig:
+    """Gradient-descent settings, unit coordinates."""
+
+    max_step: float = 0.1
+    min_step: float = 0.005
+    step_gain: float = 0.9
+    march: MarchConfig = field(default_factory=lambda: MarchConfig(max_iters=400))
+    shortcut: ShortcutConfig | None = field(default_factory=ShortcutConfig)
+    #: seconds per batch when plan_batch gets no time limit
+    time_limit: float = 5.0
+    seed: int = 0
+
+
+class GradientPlanner:
+    """Follow -grad T from each start. plan_batch plans P problems together."""
+
+    name = "gradient"
+
+    def __init__(self, robot: Robot, cost: CostToGo, cfg: GradientConfig | None = None) -> None:
+        self.robot = robot
+        self.cost = cost
+        self.cfg = cfg or GradientConfig()
+        self.gen = torch.Generator(device=self.cfg.march.device)
+        self.gen.manual_seed(self.cfg.seed)
+
+    def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
+        """start, goal: (dof,) unit coordinates."""
+        return self.plan_batch(np.asarray(start)[None] if np.ndim(start) == 1 else start,
+                               np.asarray(goal)[None] if np.ndim(goal) == 1 else goal, time_limit)[0]
+
+    def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
+        """starts, goals: (P, dof). time_limit: seconds for the whole batch.
+
+        planning_time_s is the batch time / P; info["latency_s"] when the result was ready.
+        """
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        limit = cfg.time_limit if time_limit is None else time_limit
+        errors, S, G = check_batch(self.robot, starts, goals)
+        ok = [p for p, e in enumerate(errors) if e is None]
+        results: list[PlanResult | None] = [None] * len(errors)
+        for p, e in enumerate(errors):
+            if e is not None:
+                results[p] = error_result(self.name, e, S[p], t0)
+        if ok:
+            try:
+                paths, reached, iters, _ = march(self.robot, self.cost, S[ok], G[ok], self._step, {}, cfg.march,
+                                                 t0 + limit)
+            except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
+                return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, self.name,
+                                        error=f"planner failed: {e}") for p, r in enumerate(results)]
+            march_time = time.perf_counter() - t0
+            for j, p in enumerate(ok):
+                info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors)}
+                if not reached[j]:
+                    why = "time limit" if iters[j] < cfg.march.max_iters else "max iterations"
+                    results[p] = PlanResult(False, paths[j], march_time, self.name,
+                                            error=f"goal not reached ({why})", info=info)
+                    continue
+                results[p] = finish_path(self.robot, paths[j], self.name, 0.0, cfg.shortcut, info)
+        total = time.perf_counter() - t0
+        out = []
+        for r in results:
+            assert r is not None
+            r.info["latency_s"] = total if not r.info.get("input_error") else r.planning_time_s
+            r.planning_time_s = total / len(results)
+            out.append(r)
+        return out
+
+    def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
+        """x, g: (A, dof); free: (A,) clearance / L -> x_new (A, dof)."""
+        cfg = self.cfg
+        with torch.enable_grad():
+            _, gr = self.cost.time_and_grad(x)
+        gr = torch.nan_to_num(gr.detach())
+        r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, (g - x).norm(dim=-1))
+        x_new = x - r[:, None] * gr / gr.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        # A step into the margin means descent hit an obstacle (typically on a ridge of T, where
+        # the gradient points straight at it): take a random step instead to break the symmetry.
+        # Steps shorter than free - margin are safe by the Lipschitz bound and are not checked.
+        m = cfg.march.margin
+        stuck = gr.norm(dim=-1) == 0
+        risky = r > free - m
+        if not bool((risky | stuck).any()):
+            return x_new
+        bad = stuck | (risky & ~safe_step(self.robot, x_new, r, free, m))
+        if bool(bad.any()):
+            z = torch.randn(x.shape, generator=self.gen, dtype=x.dtype, device=x.device)
+            x_rand = x + r[:, None] * z / z.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            x_new = torch.where(bad[:, None], x_rand, x_new)
+            bad = ~safe_step(self.robot, x_new, r, free, m)
+        return torch.where(bad[:, None], x, x_new)

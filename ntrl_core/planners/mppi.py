@@ -1,0 +1,178 @@
+"""Sampling MPC (MPPI) over a cost-to-go, as in the NTRL demo, batched over problems.
+
+Per iteration and problem: K action sequences of horizon H from N(mean, sigma), each action
+clamped to a step bound that grows with the clearance of the current state (a step shorter than
+the clearance cannot collide); rollouts x_{t+1} = x_t + u_t; cost
+w_first T(x_1, g) + w_last T(x_H, g) + a barrier on rollout states whose clearance is below a
+margin; weights softmax(-cost / temperature); the weighted mean sequence is the new mean, its
+first action is applied and the mean shifts by one (warm start). A problem ends once the
+straight segment to its goal is certified free (always within ``connect_radius``); then the path
+is shortcut and validated.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..robot import Robot
+from .base import PlanResult
+from .common import (
+    MarchConfig,
+    check_batch,
+    clearance_of,
+    error_result,
+    finish_path,
+    march,
+    safe_step,
+    step_limit,
+)
+from .cost import CostToGo
+from .shortcut import ShortcutConfig
+
+
+@dataclass
+class MPPIConfig:
+    """MPPI settings, unit coordinates. The demo used K=50, H=5, sigma=max_step=0.015, 200 iters."""
+
+    samples: int = 50  # K
+    horizon: int = 5  # H
+    #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration
+    max_step: float = 0.1
+    min_step: float = 0.01
+    step_gain: float = 0.9
+    #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
+    noise: float = 1.0
+    #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature)
+    w_first: float = 10.0
+    w_last: float = 1.0
+    temperature: float = 0.02
+    #: barrier_weight * relu(margin - clearance) / margin per rollout state (T is O(1))
+    barrier_weight: float = 100.0
+    #: the batched loop: iterations, joins, margins, dtype
+    march: MarchConfig = field(default_factory=MarchConfig)
+    #: None: no shortcutting
+    shortcut: ShortcutConfig | None = field(default_factory=ShortcutConfig)
+    #: start the mean along -grad T (one time_and_grad call) instead of zeros
+    grad_init: bool = True
+    #: seconds per batch when plan_batch gets no time limit
+    time_limit: float = 5.0
+    seed: int = 0
+
+
+class MPPIPlanner:
+    """MPPI over a CostToGo. plan_batch plans P problems together, one cost call per iteration."""
+
+    name = "mppi"
+
+    def __init__(self, robot: Robot, cost: CostToGo, cfg: MPPIConfig | None = None) -> None:
+        self.robot = robot
+        self.cost = cost
+        self.cfg = cfg or MPPIConfig()
+        self.gen = torch.Generator(device=self.cfg.march.device)
+        self.gen.manual_seed(self.cfg.seed)
+
+    def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
+        """start, goal: (dof,) unit coordinates."""
+        return self.plan_batch(np.asarray(start)[None] if np.ndim(start) == 1 else start,
+                               np.asarray(goal)[None] if np.ndim(goal) == 1 else goal, time_limit)[0]
+
+    def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
+        """starts, goals: (P, dof). time_limit: seconds for the whole batch (all advance together).
+
+        planning_time_s of each result is the batch's time divided by P (amortised);
+        info["latency_s"] is when that problem's result was ready.
+        """
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        limit = cfg.time_limit if time_limit is None else time_limit
+        errors, S, G = check_batch(self.robot, starts, goals)
+        ok = [p for p, e in enumerate(errors) if e is None]
+        results: list[PlanResult | None] = [None] * len(errors)
+        for p, e in enumerate(errors):
+            if e is not None:
+                results[p] = error_result(self.name, e, S[p], t0)
+        if ok:
+            S_ok, G_ok = S[ok], G[ok]
+            dt, dev = cfg.march.dtype, cfg.march.device
+            self._bounds = (torch.as_tensor(self.robot.lower, dtype=dt, device=dev),
+                            torch.as_tensor(self.robot.upper, dtype=dt, device=dev))
+            try:
+                mean = self._init_mean(S_ok, G_ok)
+                paths, reached, iters, _ = march(self.robot, self.cost, S_ok, G_ok, self._step, {"mean": mean},
+                                                 cfg.march, t0 + limit, goals_set=cfg.grad_init)
+            except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
+                return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, self.name,
+                                        error=f"planner failed: {e}") for p, r in enumerate(results)]
+            march_time = time.perf_counter() - t0
+            rng = np.random.default_rng(cfg.seed)
+            for j, p in enumerate(ok):
+                info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors)}
+                if not reached[j]:
+                    why = "time limit" if iters[j] < cfg.march.max_iters else "max iterations"
+                    results[p] = PlanResult(False, paths[j], march_time / len(errors), self.name,
+                                            error=f"goal not reached ({why})", info=info)
+                    continue
+                results[p] = finish_path(self.robot, paths[j], self.name, 0.0, cfg.shortcut, info, rng)
+        total = time.perf_counter() - t0
+        out = []
+        for r in results:
+            assert r is not None
+            r.info["latency_s"] = total if not r.info.get("input_error") else r.planning_time_s
+            r.planning_time_s = total / len(results)
+            out.append(r)
+        return out
+
+    def _init_mean(self, S: np.ndarray, G: np.ndarray) -> Tensor:
+        """S, G: (A, dof) -> initial mean actions (A, H, dof): zeros, or min_step along -grad T."""
+        cfg = self.cfg
+        dt, dev = cfg.march.dtype, cfg.march.device
+        mean = torch.zeros((len(S), cfg.horizon, self.robot.dof), dtype=dt, device=dev)
+        if cfg.grad_init:
+            self.cost.set_goals(torch.as_tensor(G, dtype=dt, device=dev))
+            with torch.enable_grad():
+                _, gr = self.cost.time_and_grad(torch.as_tensor(S, dtype=dt, device=dev))
+            gr = torch.nan_to_num(gr.detach())
+            mean[:] = (-gr / gr.norm(dim=-1, keepdim=True).clamp_min(1e-12) * cfg.min_step)[:, None, :]
+        return mean
+
+    def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
+        """One MPPI iteration for A active problems. x, g: (A, dof); state["mean"]: (A, H, dof)."""
+        cfg = self.cfg
+        mean = state["mean"]
+        A, H, dof = mean.shape
+        K = cfg.samples
+        r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, (g - x).norm(dim=-1))  # (A,)
+        rr = r[:, None, None, None]
+        eps = torch.randn((A, K, H, dof), generator=self.gen, dtype=x.dtype, device=x.device)
+        eps[:, 0] = 0.0  # keep the current mean as one candidate
+        U = mean[:, None] + cfg.noise * rr * eps
+        n = U.norm(dim=-1, keepdim=True)
+        U = U * torch.clamp(rr / n.clamp_min(1e-12), max=1.0)
+        X = x[:, None, None, :] + U.cumsum(dim=2)  # (A, K, H, dof)
+        ends = X[:, :, [0, H - 1]].reshape(A, 2 * K, dof)
+        T = self.cost.time(ends).reshape(A, K, 2)
+        T = torch.nan_to_num(T, nan=1e6, posinf=1e6)
+        cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., 1]
+        m = cfg.march.margin
+        c = clearance_of(self.robot, X)  # (A, K, H)
+        cost = cost + cfg.barrier_weight * (torch.relu(m - c) / m).sum(dim=-1)
+        lo, hi = self._bounds
+        out = (torch.relu(lo - X) + torch.relu(X - hi)).sum(dim=(-1, -2))
+        cost = cost + cfg.barrier_weight * out / m
+        w = torch.softmax(-(cost - cost.amin(dim=1, keepdim=True)) / cfg.temperature, dim=1)  # (A, K)
+        new_mean = (w[:, :, None, None] * U).sum(dim=1)  # (A, H, dof)
+        u0 = new_mean[:, 0]
+        # Keep every applied step certified: a step shorter than free - margin is safe by the
+        # Lipschitz bound (no check); a longer one needs the two end balls to cover it.
+        x_new = x + u0
+        step = u0.norm(dim=-1)
+        risky = step > free - m
+        if bool(risky.any()):
+            bad = risky & ~safe_step(self.robot, x_new, step, free, m)
+            x_new = torch.where(bad[:, None], x, x_new)
+        state["mean"] = torch.cat([new_mean[:, 1:], new_mean[:, -1:]], dim=1)  # receding horizon
+        return x_new

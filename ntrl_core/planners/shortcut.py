@@ -1,0 +1,148 @@
+"""Path shortcutting against the exact geometry, with batched certified segment checks.
+
+``segments_clear`` sphere-traces many segments at once (from both ends, one exact_clearance call
+per round for all of them), the same certificate validate_path uses. ``shortcut_path`` then
+jumps greedily from each kept vertex to the farthest vertex it sees, and optionally runs a few
+random passes between points inside segments. The result is never longer than the input and,
+when the input was valid, stays valid (every new segment passed the certified check).
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..robot import Robot
+
+
+@dataclass
+class ShortcutConfig:
+    #: clearance every new segment must keep (unit lengths); above validate_path's 1e-6 so that
+    #: shortcuts do not graze obstacles (which also makes the certified check cheap)
+    min_clearance: float = 1e-3
+    #: sphere-tracing rounds per batched check; segments not finished by then count as blocked
+    max_rounds: int = 300
+    #: random passes between points inside segments after the greedy pass
+    random_passes: int = 0
+    random_pairs: int = 32
+
+
+def segments_clear(
+    robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float = 1e-6, max_rounds: int = 300
+) -> np.ndarray:
+    """Certify straight segments a[m] -> b[m]. a, b: (M, dof) -> (M,) bool (True: clear).
+
+    Traces from both ends; clearance c at a point certifies the ball of radius c / L around it.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    M = len(a)
+    ok = np.zeros(M, dtype=bool)
+    if M == 0:
+        return ok
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
+    inb = np.all((a >= lo) & (a <= hi) & (b >= lo) & (b <= hi), axis=1)  # bounds are a box: convex
+    d = b - a
+    seg = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(seg, 1e-300)[:, None]
+    tf = np.zeros(M)  # certified from a
+    tb = np.zeros(M)  # certified from b
+    active = inb.copy()
+    for _ in range(max_rounds):
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            break
+        q = np.concatenate([a[idx] + tf[idx, None] * u[idx], b[idx] - tb[idx, None] * u[idx]])
+        c = robot.exact_clearance(q)
+        cf, cb = c[: len(idx)], c[len(idx):]
+        bad = (cf <= min_clearance) | (cb <= min_clearance)
+        tf[idx] += cf / L
+        tb[idx] += cb / L
+        fin = ~bad & (tf[idx] + tb[idx] >= seg[idx])
+        ok[idx[fin]] = True
+        active[idx[bad | fin]] = False
+    return ok
+
+
+def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
+    keep = [0]
+    i, N = 0, len(path)
+    while i < N - 1:
+        js = np.arange(i + 1, N)
+        if len(js) == 1:
+            j = N - 1
+        else:
+            a = np.repeat(path[i][None], len(js), 0)
+            clear = segments_clear(robot, a, path[js], cfg.min_clearance, cfg.max_rounds)
+            clear[0] = True  # the input's own segment: keeps validity of a valid input
+            j = int(js[np.nonzero(clear)[0][-1]])
+        keep.append(j)
+        i = j
+    return path[keep]
+
+
+def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.random.Generator) -> np.ndarray:
+    """Try random pairs of points along the path; apply the valid one that saves the most."""
+    seglen = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seglen)])
+    total = cum[-1]
+    if len(path) < 3 or total <= 0:
+        return path
+    s = np.sort(rng.uniform(0, total, size=(cfg.random_pairs, 2)), axis=1)
+
+    def point(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = np.clip(np.searchsorted(cum, t, side="right") - 1, 0, len(seglen) - 1)
+        f = np.where(seglen[k] > 0, (t - cum[k]) / np.maximum(seglen[k], 1e-300), 0.0)
+        return path[k] + f[:, None] * (path[k + 1] - path[k]), k
+
+    p1, k1 = point(s[:, 0])
+    p2, k2 = point(s[:, 1])
+    cand = k2 > k1  # points on different segments: only then can a shortcut help
+    if not cand.any():
+        return path
+    gain = (s[:, 1] - s[:, 0]) - np.linalg.norm(p2 - p1, axis=1)
+    cand &= gain > 1e-9
+    ci = np.nonzero(cand)[0]
+    if len(ci) == 0:
+        return path
+    ok = segments_clear(robot, p1[ci], p2[ci], cfg.min_clearance, cfg.max_rounds)
+    if not ok.any():
+        return path
+    best = ci[ok][np.argmax(gain[ci[ok]])]
+    return np.concatenate([path[: k1[best] + 1], p1[best][None], p2[best][None], path[k2[best] + 1:]])
+
+
+def shortcut_path(
+    robot: Robot, path: np.ndarray, cfg: ShortcutConfig | None = None, rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """Shorten a polyline. path: (N, dof) -> (M, dof), M <= N + 2 * random_passes, same end points."""
+    cfg = cfg or ShortcutConfig()
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) < 3:
+        return path
+    # drop repeated vertices first (a stalled planner leaves many)
+    step = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    path = np.concatenate([path[:1], path[1:][step > 0]]) if np.any(step == 0) else path
+    if len(path) < 3:
+        return path
+    out = _greedy(robot, path, cfg)
+    if cfg.random_passes > 0 and len(out) >= 3:
+        rng = rng or np.random.default_rng(0)
+        for _ in range(cfg.random_passes):
+            out = _random_pass(robot, out, cfg, rng)
+    return out
+
+
+def resample_path(path: np.ndarray, step: float) -> np.ndarray:
+    """Insert points so that no segment is longer than step. path: (N, dof) -> (M, dof)."""
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) < 2:
+        return path
+    out = [path[:1]]
+    for a, b in itertools.pairwise(path):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.concatenate(out)

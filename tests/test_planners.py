@@ -1,0 +1,409 @@
+"""Planners over a cost-to-go: free space, a disc obstacle with its exact geodesic, fallback,
+input errors and shortcutting. Obstacles and the obstacle-aware cost live here (no model)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ntrl_core.planners import (
+    EuclideanCostToGo,
+    FallbackPlanner,
+    GradientConfig,
+    GradientPlanner,
+    MarchConfig,
+    MPPIConfig,
+    MPPIPlanner,
+    PlanResult,
+    ShortcutConfig,
+    TGuidedRRT,
+    TGuidedRRTConfig,
+    segments_clear,
+    shortcut_path,
+)
+from ntrl_core.robot import PointRobot
+from ntrl_core.scene.base import Scene
+from ntrl_core.validate import path_length, validate_path
+
+
+class Disc:
+    """Disc obstacle (scene units)."""
+
+    dim = 2
+
+    def __init__(self, center, radius: float) -> None:
+        self.c = np.asarray(center, dtype=np.float64)
+        self.r = float(radius)
+
+    def distance(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - torch.as_tensor(self.c, dtype=x.dtype)).norm(dim=-1) - self.r
+
+    def exact_distance(self, x: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(np.asarray(x, dtype=np.float64) - self.c, axis=-1) - self.r
+
+    def surface_samples(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        a = rng.uniform(0, 2 * np.pi, n)
+        return self.c + self.r * np.stack([np.cos(a), np.sin(a)], 1)
+
+    def bounds(self):
+        return self.c - self.r, self.c + self.r
+
+
+class Box:
+    """Axis-aligned box obstacle (scene units), exact signed distance."""
+
+    dim = 2
+
+    def __init__(self, lo, hi) -> None:
+        self.lo = np.asarray(lo, dtype=np.float64)
+        self.hi = np.asarray(hi, dtype=np.float64)
+
+    def distance(self, x: torch.Tensor) -> torch.Tensor:
+        c = torch.as_tensor((self.lo + self.hi) / 2, dtype=x.dtype)
+        h = torch.as_tensor((self.hi - self.lo) / 2, dtype=x.dtype)
+        q = (x - c).abs() - h
+        return q.clamp_min(0).norm(dim=-1) + q.amax(dim=-1).clamp_max(0)
+
+    def exact_distance(self, x: np.ndarray) -> np.ndarray:
+        c, h = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
+        q = np.abs(np.asarray(x, dtype=np.float64) - c) - h
+        return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(axis=-1), 0)
+
+    def surface_samples(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(self.lo, self.hi, (n, 2))
+
+    def bounds(self):
+        return self.lo, self.hi
+
+
+class DiscGeodesic:
+    """Exact shortest-path length around one disc (radius inflated by a margin): tangent + arc."""
+
+    def __init__(self, center, radius: float) -> None:
+        self.dof = 2
+        self.c = torch.as_tensor(center, dtype=torch.float64)
+        self.r = radius
+        self.goals: torch.Tensor | None = None
+
+    def set_goals(self, goals: torch.Tensor) -> None:
+        self.goals = goals.detach()
+
+    def _T(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        c, r = self.c.to(x.dtype), self.r
+        d = g - x
+        t = (((c - x) * d).sum(-1) / (d * d).sum(-1).clamp_min(1e-12)).clamp(0, 1)
+        blocked = ((x + t[..., None] * d - c).norm(dim=-1) < r)
+        a, b = x - c, g - c
+        da, db = a.norm(dim=-1).clamp_min(r * (1 + 1e-6)), b.norm(dim=-1).clamp_min(r * (1 + 1e-6))
+        th = torch.acos(((a * b).sum(-1) / (da * db)).clamp(-1 + 1e-6, 1 - 1e-6))
+        arc = (th - torch.acos((r / da).clamp_max(1 - 1e-6)) - torch.acos((r / db).clamp_max(1 - 1e-6))).clamp_min(0)
+        around = (da**2 - r**2).sqrt() + (db**2 - r**2).sqrt() + r * arc
+        return torch.where(blocked, around, (d.pow(2).sum(-1) + 1e-18).sqrt())
+
+    def time(self, x: torch.Tensor) -> torch.Tensor:
+        return self._T(x, self.goals.to(x.dtype)[:, None, :])
+
+    def time_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            xx = x.detach().clone().requires_grad_(True)
+            T = self._T(xx, self.goals.to(x.dtype))
+            (g,) = torch.autograd.grad(T.sum(), xx)
+        return T.detach(), g
+
+
+class GridFMMCost:
+    """Obstacle-aware cost from scikit-fmm on an n x n grid of [-0.5, 0.5]^2 with speed
+    clip(clearance / d_max, 0.1, 1), bilinearly interpolated (differentiable via grid_sample)."""
+
+    def __init__(self, robot: PointRobot, n: int = 101, d_max: float = 0.05) -> None:
+        self.dof, self.robot, self.n = 2, robot, n
+        ax = np.linspace(-0.5, 0.5, n)
+        X, Y = np.meshgrid(ax, ax, indexing="ij")
+        self.pts = np.stack([X.ravel(), Y.ravel()], 1)
+        c = robot.exact_clearance(self.pts).reshape(n, n)
+        self.free = c > 0
+        self.speed = np.clip(c / d_max, 0.1, 1.0)
+        self.h = float(ax[1] - ax[0])
+        self.grids: torch.Tensor | None = None
+
+    def set_goals(self, goals: torch.Tensor) -> None:
+        import skfmm
+
+        out = []
+        for g in goals.detach().double().numpy():
+            phi = np.linalg.norm(self.pts - g, axis=1).reshape(self.n, self.n) - 1.5 * self.h
+            phi = np.ma.MaskedArray(phi, ~self.free)
+            T = skfmm.travel_time(phi, self.speed, dx=float(self.h))
+            T = np.ma.filled(T, 10.0)
+            near = np.linalg.norm(self.pts - g, axis=1).reshape(self.n, self.n) <= 1.5 * self.h
+            T[near] = np.linalg.norm(self.pts - g, axis=1).reshape(self.n, self.n)[near]
+            out.append(np.where(self.free, T, 10.0))
+        self.grids = torch.as_tensor(np.stack(out))[:, None]  # (P, 1, n, n), dims (x, y)
+
+    def time(self, x: torch.Tensor) -> torch.Tensor:
+        g = self.grids.to(x.dtype)
+        # grid_sample's grid is (W=x[..., 1]... ) so swap: input dims (H=x, W=y)
+        xy = torch.stack([x[..., 1], x[..., 0]], -1) * 2.0
+        return torch.nn.functional.grid_sample(g, xy[:, :, None, :], align_corners=True,
+                                               padding_mode="border")[:, 0, :, 0]
+
+    def time_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            xx = x.detach().clone().requires_grad_(True)
+            T = self.time(xx[:, None, :])[:, 0]
+            (g,) = torch.autograd.grad(T.sum(), xx)
+        return T.detach(), g
+
+
+def wall_robot() -> PointRobot:
+    """A wall across the middle with a gap at the top."""
+    return PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], obstacles=[Box([-0.05, -0.5], [0.05, 0.3])]))
+
+
+def free_robot() -> PointRobot:
+    return PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5]))
+
+
+def disc_robot() -> PointRobot:
+    return PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], obstacles=[Disc([0.0, 0.0], 0.15)]))
+
+
+def no_join(cfg_march: MarchConfig) -> MarchConfig:
+    """Join only near the goal, so the planners really march (the free join ends at once)."""
+    cfg_march.connect_radius = 0.03
+    return cfg_march
+
+
+def planners(robot, cost, join_far: bool = True):
+    mm = MarchConfig() if join_far else no_join(MarchConfig())
+    gm = MarchConfig(max_iters=400) if join_far else no_join(MarchConfig(max_iters=400))
+    return [MPPIPlanner(robot, cost, MPPIConfig(march=mm)), GradientPlanner(robot, cost, GradientConfig(march=gm))]
+
+
+def assert_valid(robot, r: PlanResult, start, goal) -> None:
+    assert r.success, r.error
+    assert validate_path(robot, r.path).valid
+    np.testing.assert_allclose(r.path[0], start)
+    np.testing.assert_allclose(r.path[-1], goal)
+
+
+@pytest.mark.parametrize("join_far", [True, False])
+def test_free_space_near_straight(join_far: bool) -> None:
+    rob = free_robot()
+    rng = np.random.default_rng(1)
+    S = rng.uniform(-0.45, 0.45, (8, 2))
+    G = rng.uniform(-0.45, 0.45, (8, 2))
+    for pl in planners(rob, EuclideanCostToGo(2), join_far):
+        res = pl.plan_batch(S, G)
+        for s, g, r in zip(S, G, res):
+            assert_valid(rob, r, s, g)
+            assert r.length <= 1.02 * np.linalg.norm(g - s) + 1e-9
+            assert r.planner == pl.name
+
+
+def test_around_disc_with_geodesic_cost() -> None:
+    rob = disc_robot()
+    cost = DiscGeodesic([0.0, 0.0], 0.15 + 0.02)
+    S = np.array([[-0.4, 0.0], [-0.4, 0.05], [0.0, -0.4], [-0.3, -0.3]])
+    G = np.array([[0.4, 0.0], [0.4, -0.05], [0.0, 0.4], [0.3, 0.3]])
+    for pl in planners(rob, cost, join_far=False):
+        res = pl.plan_batch(S, G)
+        for s, g, r in zip(S, G, res):
+            assert_valid(rob, r, s, g)
+            # never shorter than the true geodesic, and not far from it
+            T = cost._T(torch.as_tensor(s), torch.as_tensor(g)).item()
+            assert r.length <= 1.15 * T
+
+
+def test_through_gap_with_grid_fmm_cost() -> None:
+    rob = wall_robot()
+    cost = GridFMMCost(rob)
+    S = np.array([[-0.3, -0.2], [-0.4, -0.4], [-0.2, 0.1]])
+    G = np.array([[0.3, -0.2], [0.4, -0.3], [0.2, 0.0]])
+    for pl in planners(rob, cost, join_far=True):
+        res = pl.plan_batch(S, G)
+        for s, g, r in zip(S, G, res):
+            assert_valid(rob, r, s, g)
+            assert r.path[:, 1].max() > 0.3  # went through the gap
+
+
+def test_batched_matches_single() -> None:
+    rob = disc_robot()
+    cost = DiscGeodesic([0.0, 0.0], 0.17)
+    S = np.array([[-0.4, 0.01], [0.35, 0.35], [-0.45, -0.2]])
+    G = np.array([[0.4, -0.02], [-0.35, -0.3], [-0.3, -0.1]])
+    for pl in planners(rob, cost, join_far=False):
+        batch = pl.plan_batch(S, G)
+        for s, g, rb in zip(S, G, batch):
+            r1 = pl.plan(s, g)
+            assert r1.success == rb.success
+            assert abs(r1.length - rb.length) < 0.1 * r1.length
+            assert set(r1.info) == set(rb.info)
+
+
+@pytest.mark.parametrize(
+    "start, goal, msg",
+    [
+        ([0.0, 0.0, 0.0], [0.3, 0.3], "start must have length 2"),
+        ([0.3, 0.3], [0.1], "goal must have length 2"),
+        ([np.nan, 0.3], [0.3, 0.3], "start has non-finite"),
+        ([0.3, 0.3], [np.inf, 0.3], "goal has non-finite"),
+        ([0.7, 0.3], [0.3, 0.3], "start is out of bounds"),
+        ([0.0, 0.05], [0.3, 0.3], "start is in collision"),
+        ([0.3, 0.3], [0.1, 0.0], "goal is in collision"),
+        (["a", "b"], [0.3, 0.3], "not numeric"),
+    ],
+)
+def test_invalid_inputs(start, goal, msg) -> None:
+    rob = disc_robot()
+    for pl in planners(rob, DiscGeodesic([0, 0], 0.17)):
+        r = pl.plan(np.array(start, dtype=object) if isinstance(start[0], str) else np.array(start), np.array(goal))
+        assert not r.success and msg in r.error
+    # one bad problem does not spoil the batch
+    r = planners(rob, DiscGeodesic([0, 0], 0.17))[0].plan_batch(
+        np.array([[0.0, 0.05], [-0.4, 0.0]]), np.array([[0.3, 0.3], [0.4, 0.0]]))
+    assert not r[0].success and r[0].error == "start is in collision"
+    assert r[1].success
+
+
+class WaypointPlanner:
+    """Backup for the fallback test: go via fixed waypoints, validate."""
+
+    name = "waypoints"
+
+    def __init__(self, robot, via) -> None:
+        self.robot, self.via = robot, np.asarray(via, dtype=np.float64)
+        self.calls = 0
+
+    def plan(self, start, goal, time_limit=None) -> PlanResult:
+        self.calls += 1
+        path = np.vstack([start, self.via, goal])
+        ok = validate_path(self.robot, path).valid
+        return PlanResult(ok, path, 0.0, self.name, None if ok else "blocked", path_length(path))
+
+    def plan_batch(self, starts, goals, time_limit=None):
+        return [self.plan(s, g, time_limit) for s, g in zip(starts, goals)]
+
+
+def test_fallback_uses_backup_when_primary_fails() -> None:
+    # a wall across the middle with a gap at the top; the Euclidean cost points into the wall
+    rob = wall_robot()
+    prim = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(march=MarchConfig(max_iters=40)))
+    back = WaypointPlanner(rob, [[-0.2, 0.4], [0.2, 0.4]])
+    fb = FallbackPlanner(prim, back)
+    S = np.array([[-0.3, -0.2], [-0.3, 0.4]])
+    G = np.array([[0.3, -0.2], [0.3, 0.4]])
+    res = fb.plan_batch(S, G, time_limit=5.0)
+    assert res[0].success and res[0].planner == "waypoints" and res[0].info["fallback"] is True
+    assert res[1].success and res[1].planner == "mppi" and not res[1].info.get("fallback")
+    assert back.calls == 1
+    # input errors are not retried
+    r = fb.plan(np.array([0.0, 0.0]), np.array([0.3, 0.3]))
+    assert not r.success and "collision" in r.error and back.calls == 1
+
+
+def test_segments_clear_matches_validate() -> None:
+    rob = disc_robot()
+    rng = np.random.default_rng(3)
+    a = rob.scene.sample_free(200, rng)
+    b = rob.scene.sample_free(200, rng)
+    ok = segments_clear(rob, a, b, 1e-6, max_rounds=2000)
+    ref = np.array([validate_path(rob, np.stack([p, q])).valid for p, q in zip(a, b)])
+    assert (ok == ref).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-0.49, 0.49), st.floats(-0.49, 0.49)), min_size=2, max_size=12),
+       st.integers(0, 3))
+def test_shortcut_never_longer_and_valid(pts, passes) -> None:
+    rob = free_robot()
+    path = np.array(pts, dtype=np.float64)
+    out = shortcut_path(rob, path, ShortcutConfig(random_passes=passes), np.random.default_rng(0))
+    assert path_length(out) <= path_length(path) + 1e-9
+    np.testing.assert_allclose(out[0], path[0])
+    np.testing.assert_allclose(out[-1], path[-1])
+    assert validate_path(rob, out).valid
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000))
+def test_shortcut_keeps_validity_around_disc(seed) -> None:
+    rob = disc_robot()
+    rng = np.random.default_rng(seed)
+    # a valid random polyline: a ring of points around the disc
+    a0 = rng.uniform(0, np.pi)
+    ang = np.linspace(a0, a0 + rng.uniform(0.5, 1.5) * np.pi, 12)
+    rad = rng.uniform(0.18, 0.45, len(ang))
+    path = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+    if not validate_path(rob, path).valid:
+        return
+    out = shortcut_path(rob, path, ShortcutConfig(random_passes=2), rng)
+    assert path_length(out) <= path_length(path) + 1e-9
+    assert validate_path(rob, out).valid
+
+
+def test_time_limit_respected() -> None:
+    rob = disc_robot()
+    pl = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(march=MarchConfig(max_iters=100_000)))
+    t0 = time.perf_counter()
+    r = pl.plan(np.array([-0.4, 0.0]), np.array([0.4, 0.0]), time_limit=0.3)
+    assert time.perf_counter() - t0 < 1.5
+    assert not r.success or validate_path(rob, r.path).valid
+
+
+@pytest.mark.parametrize("good_cost", [True, False])
+def test_tguided_rrt_through_gap(good_cost: bool) -> None:
+    rob = wall_robot()
+    cost = GridFMMCost(rob) if good_cost else EuclideanCostToGo(2)
+    pl = TGuidedRRT(rob, cost, TGuidedRRTConfig(seed=1))
+    S = np.array([[-0.3, -0.2], [-0.4, -0.4]])
+    G = np.array([[0.3, -0.2], [0.4, -0.3]])
+    for s, g, r in zip(S, G, pl.plan_batch(S, G, time_limit=10.0)):
+        assert_valid(rob, r, s, g)
+        assert r.planner == "tguided_rrt"
+    assert pl.plan(np.array([0.0, 0.0]), np.array([0.3, 0.3])).error == "start is in collision"
+
+
+def test_fallback_with_tguided_rrt_backup() -> None:
+    rob = wall_robot()
+    prim = GradientPlanner(rob, EuclideanCostToGo(2), GradientConfig(march=MarchConfig(max_iters=30)))
+    fb = FallbackPlanner(prim, TGuidedRRT(rob, EuclideanCostToGo(2)))
+    r = fb.plan(np.array([-0.3, -0.2]), np.array([0.3, -0.2]), time_limit=10.0)
+    assert_valid(rob, r, [-0.3, -0.2], [0.3, -0.2])
+    assert r.planner == "tguided_rrt" and r.info["fallback"] and "gradient" in fb.name
+
+
+@pytest.mark.parametrize("make", [
+    lambda rob, c: MPPIPlanner(rob, c), lambda rob, c: GradientPlanner(rob, c), lambda rob, c: TGuidedRRT(rob, c)])
+def test_edge_cases_3d(make) -> None:
+    rob = PointRobot(Scene(3, [0, 0, 0], [2, 1, 1]))  # unit bounds x in +-0.5, y, z in +-0.25
+    pl = make(rob, EuclideanCostToGo(3))
+    q = np.array([0.1, 0.1, 0.1])
+    r = pl.plan(q, q)
+    assert r.success and r.length == 0.0
+    assert pl.plan_batch(np.zeros((0, 3)), np.zeros((0, 3))) == []
+    r = pl.plan(np.array([-0.4, -0.2, -0.2]), np.array([0.4, 0.2, 0.2]))
+    assert r.success and validate_path(rob, r.path).valid
+    assert "out of bounds" in pl.plan(np.array([0.0, 0.3, 0.0]), q).error
+    res = pl.plan_batch(np.zeros((2, 3)), np.zeros((3, 3)))
+    assert all(not x.success for x in res)
+
+
+class BrokenCost(EuclideanCostToGo):
+    def time(self, x):
+        raise RuntimeError("field exploded")
+
+    def time_and_grad(self, x):
+        raise RuntimeError("field exploded")
+
+
+def test_broken_cost_reports_error() -> None:
+    rob = wall_robot()
+    for pl in planners(rob, BrokenCost(2), join_far=False):
+        res = pl.plan_batch(np.array([[-0.3, -0.2], [0.0, 0.0]]), np.array([[0.3, -0.2], [0.3, 0.3]]))
+        assert not res[0].success and "field exploded" in res[0].error
+        assert res[1].error == "start is in collision"
