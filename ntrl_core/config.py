@@ -55,7 +55,7 @@ class RunConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None, base: "RunConfig | None" = None) -> "RunConfig":
+    def from_dict(cls, d: dict[str, Any] | None, base: RunConfig | None = None) -> RunConfig:
         """Overlay ``d`` (nested sections) on ``base`` (default: RunConfig())."""
         cfg = base or cls()
         if d is None:
@@ -79,7 +79,7 @@ class RunConfig:
         return cls(**out)
 
     @classmethod
-    def from_yaml(cls, path: str | Path, base: "RunConfig | None" = None) -> "RunConfig":
+    def from_yaml(cls, path: str | Path, base: RunConfig | None = None) -> RunConfig:
         try:
             text = Path(path).read_text()
         except OSError as e:
@@ -97,15 +97,16 @@ class RunConfig:
 def defaults_for_kind(kind: str, dof: int) -> RunConfig:
     """Settings that work per scene kind (the paper's and demo's where they exist)."""
     cfg = RunConfig()
-    if kind == "maze":
-        cfg.speed = SpeedConfig(reshape_a=None)
-        cfg.loss.td_step = 0.02
-    elif kind == "indoor":
-        cfg.loss.td_step = 0.02
-    elif kind == "arm":
+    if kind != "arm":
+        # point robots: the demo's reshaping makes the slow band around obstacles ~8x slower
+        # than the plain clip (S* ~ 0.012 at d_min), so no geodesic tunnels through thin walls
+        cfg.speed = SpeedConfig(reshape_a=1.025)
+        # a 2-core CPU trains width 128 several times faster than 256 (docs/RESULTS.md)
+        cfg.model.width = 128
+    if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1
         cfg.loss.td_step = 0.005
         cfg.loss.w_normal = 2e-4
-        cfg.speed.safety_margin = 0.01
+        cfg.speed = SpeedConfig(reshape_a=1.0, safety_margin=0.01)
     return cfg

@@ -24,7 +24,7 @@ class Batch:
     ns: Tensor  # unit clearance normal at q_s
     ng: Tensor
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         return Batch(*(getattr(self, k).to(device) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
 
 
@@ -52,14 +52,17 @@ def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: 
     v = v / v.norm(dim=-1, keepdim=True)
     q = qs if which == 0 else qg
     qp, qm = q + h * v, q - h * v
-    pairs = (torch.cat([qp, qm, q]), torch.cat([qg] * 3)) if which == 0 else (torch.cat([qs] * 3), torch.cat([qp, qm, q]))
+    moved, fixed = torch.cat([qp, qm, q]), torch.cat([qg if which == 0 else qs] * 3)
+    pairs = (moved, fixed) if which == 0 else (fixed, moved)
     t = model(*pairs, ctx).reshape(3, -1)
     return qs.shape[1] * (t[0] + t[1] - 2 * t[2]) / (h * h)
 
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
-    """-> (scalar loss, per-term detached means for logging: tensors, so no sync here). lower/upper: (dof,) unit bounds."""
+    """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
+
+    lower/upper: (dof,) unit bounds."""
     t, gs, gg, fs, fg = model.time_grad_embed(batch.qs, batch.qg, ctx)
     zero = torch.zeros_like(t)
     total = zero

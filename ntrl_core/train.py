@@ -106,7 +106,10 @@ def train(
             records.append(rec)
             if log_f:
                 log_f.write(json.dumps(rec) + "\n")
-            bar.set_postfix(loss=f"{epoch_loss:.3g}", **({"err": f"{rec['rel_error']:.3%}"} if "rel_error" in rec else {}))
+            shown = {"loss": f"{epoch_loss:.3g}"}
+            if "rel_error" in rec:
+                shown["err"] = f"{rec['rel_error']:.3%}"
+            bar.set_postfix(**shown)
             if tc.target_rel_error is not None and rec.get("rel_error", math.inf) <= tc.target_rel_error:
                 break
             if tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s:

@@ -70,37 +70,51 @@ class Scene:
         for ob in self.obstacles:
             if ob.dim != self.dim:
                 raise SceneError(f"obstacle of dim {ob.dim} in a scene of dim {self.dim}")
+        # derived once: clearance() sits in planners' inner loops
+        self._center = 0.5 * (self.lower + self.upper)
+        self._scale = float(np.max(self.upper - self.lower))
+        self._ulo = (self.lower - self._center) / self._scale
+        self._uhi = (self.upper - self._center) / self._scale
+        self._torch: dict = {}
 
     # --- normalisation -------------------------------------------------------------------
     @property
     def center(self) -> np.ndarray:
-        return 0.5 * (self.lower + self.upper)
+        return self._center
 
     @property
     def scale(self) -> float:
         """Scene units per unit coordinate (the longest edge of the bounds)."""
-        return float(np.max(self.upper - self.lower))
+        return self._scale
 
     @property
     def unit_lower(self) -> np.ndarray:
-        return (self.lower - self.center) / self.scale
+        return self._ulo
 
     @property
     def unit_upper(self) -> np.ndarray:
-        return (self.upper - self.center) / self.scale
+        return self._uhi
+
+    def _consts(self, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(center, unit lower, unit upper) as tensors of like's dtype and device, cached."""
+        key = (like.dtype, like.device)
+        c = self._torch.get(key)
+        if c is None:
+            c = tuple(torch.as_tensor(a, dtype=like.dtype, device=like.device)
+                      for a in (self._center, self._ulo, self._uhi))
+            self._torch[key] = c
+        return c
 
     def to_unit(self, x):
         """Scene units -> unit coordinates; numpy or torch, (..., dim)."""
         if isinstance(x, Tensor):
-            c = torch.as_tensor(self.center, dtype=x.dtype, device=x.device)
-            return (x - c) / self.scale
+            return (x - self._consts(x)[0]) / self._scale
         return (np.asarray(x, dtype=np.float64) - self.center) / self.scale
 
     def from_unit(self, u):
         """Unit coordinates -> scene units; numpy or torch, (..., dim)."""
         if isinstance(u, Tensor):
-            c = torch.as_tensor(self.center, dtype=u.dtype, device=u.device)
-            return u * self.scale + c
+            return u * self._scale + self._consts(u)[0]
         return np.asarray(u, dtype=np.float64) * self.scale + self.center
 
     # --- clearance -----------------------------------------------------------------------
@@ -109,8 +123,7 @@ class Scene:
 
         Differentiable in u (the obstacle kinds' torch distances); negative in collision.
         """
-        lo = torch.as_tensor(self.unit_lower, dtype=u.dtype, device=u.device)
-        hi = torch.as_tensor(self.unit_upper, dtype=u.dtype, device=u.device)
+        _, lo, hi = self._consts(u)
         d = torch.minimum(u - lo, hi - u).amin(dim=-1)
         if self.obstacles:
             x = self.from_unit(u)

@@ -1,0 +1,274 @@
+"""The `ntrl` command line: train, field, plan, eval, fmm-error, plot.
+
+Everything the user types and reads is in scene units; bad input exits with status 2 and one
+line on stderr, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .checkpoint import CheckpointError
+from .config import ConfigError, RunConfig, defaults_for_kind
+from .planners.base import PlanResult
+from .run import PLANNERS, Run, RunError, copy_scene
+from .scene.base import SceneError
+
+
+class UsageError(ValueError):
+    """Bad command-line input."""
+
+
+USER_ERRORS = (UsageError, SceneError, ConfigError, CheckpointError, RunError)
+
+
+# --- helpers ------------------------------------------------------------------------------
+def _point(run: Run, values: list[float] | None, what: str) -> np.ndarray:
+    """Scene-unit coordinates from the command line -> unit coordinates, checked."""
+    if values is None:
+        raise UsageError(f"--{what} is required")
+    q = np.asarray(values, dtype=np.float64)
+    if q.shape != (run.robot.dof,):
+        raise UsageError(f"--{what} needs {run.robot.dof} numbers (the scene is {run.scene.dim}D), got {len(q)}")
+    if not np.all(np.isfinite(q)):
+        raise UsageError(f"--{what} must be finite numbers")
+    lo, hi = run.scene.lower, run.scene.upper
+    if np.any(q < lo) or np.any(q > hi):
+        raise UsageError(f"{what} {values} is outside the scene bounds {lo.tolist()} .. {hi.tolist()}")
+    u = run.scene.to_unit(q)
+    if run.robot.exact_clearance(u[None])[0] <= 0:
+        raise UsageError(f"{what} {values} is inside an obstacle")
+    return u
+
+
+def result_to_json(run: Run, r: PlanResult) -> dict:
+    """A PlanResult in scene units, as `plan` prints it."""
+    path = run.scene.from_unit(np.asarray(r.path, dtype=np.float64)) if len(r.path) else np.zeros((0, run.robot.dof))
+    length = r.length * run.scene.scale if np.isfinite(r.length) else None
+    return {
+        "success": bool(r.success),
+        "path": np.round(path, 9).tolist() if r.success else [],
+        "length": length if r.success else None,
+        "planning_time_s": float(r.planning_time_s),
+        "planner": r.planner,
+        "error": r.error,
+    }
+
+
+def _load_run(args) -> Run:
+    return Run.load(args.run, device=getattr(args, "device", "cpu") or "cpu")
+
+
+# --- commands -----------------------------------------------------------------------------
+def cmd_train(args) -> int:
+    from .evaluate import default_eval_goals, fmm_error
+    from .robot import PointRobot
+    from .samples import make_samples
+    from .scene.io import load_scene
+    from .speed import SpeedField
+    from .train import train
+
+    scene = load_scene(args.scene)
+    robot = PointRobot(scene)
+    cfg = defaults_for_kind(scene.kind, robot.dof)
+    if args.config:
+        cfg = RunConfig.from_yaml(args.config, base=cfg)
+    if args.epochs is not None:
+        cfg.train.epochs = args.epochs
+    if args.device:
+        cfg.train.device = args.device
+    if args.seed is not None:
+        cfg.train.seed = cfg.samples.seed = cfg.model.seed = args.seed
+    if args.eval_every is not None:
+        cfg.train.eval_every = args.eval_every
+    if cfg.train.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda asked for, but this torch sees no CUDA device")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene_copy = copy_scene(args.scene, out / "scene")
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+    speed = SpeedField(robot, cfg.speed, scene.kind)
+    t0 = time.perf_counter()
+    samples = make_samples(robot, speed, cfg.samples)
+    t_samples = time.perf_counter() - t0
+    goals = default_eval_goals(robot)
+    evaluator = (lambda m: fmm_error(m, robot, speed, goals, cfg.train.eval_grid)) if cfg.train.eval_every else None
+    (out / "log.jsonl").unlink(missing_ok=True)
+    meta = {"scene": str(scene_copy.relative_to(out)), "kind": scene.kind, "dof": robot.dof,
+            "status": "training", "sample_time_s": round(t_samples, 3)}
+    # written first so that a run can be inspected (plan, plot) while it trains
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+    t1 = time.perf_counter()
+    model, records = train(robot, samples, cfg, out, evaluator=evaluator, progress=not args.quiet)
+    t_train = time.perf_counter() - t1
+    meta.update(status="done", epochs_run=len(records), train_time_s=round(t_train, 3),
+                final=records[-1] if records else {})
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+    print(json.dumps({"run": str(out), "epochs": len(records), "train_time_s": round(t_train, 2),
+                      **{k: v for k, v in meta["final"].items() if k in ("loss", "rel_error", "abs_error")}}))
+    return 0
+
+
+def cmd_field(args) -> int:
+    from .baselines.fmm import grid_centres, grid_points
+    from .evaluate import field_on_grid
+
+    run = _load_run(args)
+    goal = _point(run, args.goal, "goal")
+    if args.grid < 2:
+        raise UsageError("--grid must be at least 2")
+    t = field_on_grid(run.model, run.robot, goal, args.grid, run.cost_to_go().ctx) * run.scene.scale
+    pts = grid_points(grid_centres(run.robot, args.grid))
+    free = (run.robot.exact_clearance(pts) > 0).reshape(t.shape)
+    t = np.where(free, t, np.nan)
+    np.save(args.out, t.astype(np.float64))
+    if args.speed_out:
+        import torch
+
+        s = run.speed(torch.as_tensor(pts)).numpy().reshape(t.shape)
+        np.save(args.speed_out, np.where(free, s, np.nan))
+    print(json.dumps({"out": args.out, "shape": list(t.shape), "speed_out": args.speed_out}))
+    return 0
+
+
+def cmd_plan(args) -> int:
+    run = _load_run(args)
+    start, goal = _point(run, args.start, "start"), _point(run, args.goal, "goal")
+    planner = run.planner(args.planner)
+    r = planner.plan(start, goal, args.time_limit)
+    print(json.dumps(result_to_json(run, r)))
+    return 0 if r.success else 1
+
+
+def read_problems(run: Run, path: str) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as e:
+        raise UsageError(f"cannot read problems file {path}: {e.strerror or e}") from None
+    except json.JSONDecodeError as e:
+        raise UsageError(f"problems file {path} is not valid JSON: {e}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("problems"), list) or not data["problems"]:
+        raise UsageError(f"{path} must hold {{\"problems\": [{{\"start\": [...], \"goal\": [...]}}, ...]}}")
+    starts, goals = [], []
+    for i, p in enumerate(data["problems"]):
+        if not isinstance(p, dict) or "start" not in p or "goal" not in p:
+            raise UsageError(f"problem {i} in {path} needs 'start' and 'goal'")
+        try:
+            starts.append(_point(run, p["start"], "start"))
+            goals.append(_point(run, p["goal"], "goal"))
+        except (UsageError, TypeError, ValueError) as e:
+            raise UsageError(f"problem {i} in {path}: {e}") from None
+    return np.array(starts), np.array(goals)
+
+
+def cmd_eval(args) -> int:
+    from .evaluate import summarise
+
+    run = _load_run(args)
+    starts, goals = read_problems(run, args.problems)
+    planner = run.planner(args.planner)
+    results = [planner.plan(s, g, args.time_limit) for s, g in zip(starts, goals)]
+    out = {"planner": args.planner, "results": [result_to_json(run, r) for r in results],
+           "summary": summarise(results)}
+    out["summary"]["mean_length"] *= run.scene.scale
+    Path(args.out).write_text(json.dumps(out, indent=1))
+    print(json.dumps(out["summary"]))
+    return 0
+
+
+def cmd_fmm_error(args) -> int:
+    from .evaluate import default_eval_goals, fmm_error
+
+    run = _load_run(args)
+    goals = default_eval_goals(run.robot, args.goals)
+    e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx)
+    print(json.dumps({"mean_abs_error": e["abs_error"] * run.scene.scale, "mean_rel_error": e["rel_error"],
+                      "grid": args.grid, "goals": len(goals), "units": "scene"}))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plots import plot_field
+
+    run = _load_run(args)
+    goal = _point(run, args.goal, "goal")
+    plot_field(run, goal, args.out, grid=args.grid)
+    print(json.dumps({"out": args.out}))
+    return 0
+
+
+# --- parser -------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ntrl", description="NTRL time fields for robot motion planning")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    t = sub.add_parser("train", help="train a time field for a scene")
+    t.add_argument("scene")
+    t.add_argument("--out", required=True, help="run directory to write")
+    t.add_argument("--config", help="YAML overriding the defaults of the scene kind")
+    t.add_argument("--epochs", type=int)
+    t.add_argument("--device", help="cpu or cuda")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--eval-every", type=int, help="log the error against fast marching every N epochs")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(fn=cmd_train)
+
+    f = sub.add_parser("field", help="T(q, goal) on a grid, NaN inside obstacles")
+    f.add_argument("run")
+    f.add_argument("--goal", type=float, nargs="+", required=True)
+    f.add_argument("--grid", type=int, required=True)
+    f.add_argument("--out", required=True)
+    f.add_argument("--speed-out")
+    f.set_defaults(fn=cmd_field)
+
+    for name, fn, hlp in (("plan", cmd_plan, "plan one path"), ("eval", cmd_eval, "plan a problem set")):
+        q = sub.add_parser(name, help=hlp)
+        q.add_argument("run")
+        if name == "plan":
+            q.add_argument("--start", type=float, nargs="+", required=True)
+            q.add_argument("--goal", type=float, nargs="+", required=True)
+        else:
+            q.add_argument("--problems", required=True)
+            q.add_argument("--out", required=True)
+        q.add_argument("--planner", default="mppi", choices=PLANNERS)
+        q.add_argument("--time-limit", type=float, default=None, help="seconds per problem")
+        q.set_defaults(fn=fn)
+
+    e = sub.add_parser("fmm-error", help="error of T against fast marching")
+    e.add_argument("run")
+    e.add_argument("--grid", type=int, default=128)
+    e.add_argument("--goals", type=int, default=3)
+    e.set_defaults(fn=cmd_fmm_error)
+
+    pl = sub.add_parser("plot", help="T contours over the speed field, fast marching beside")
+    pl.add_argument("run")
+    pl.add_argument("--goal", type=float, nargs="+", required=True)
+    pl.add_argument("--out", required=True)
+    pl.add_argument("--grid", type=int, default=200)
+    pl.set_defaults(fn=cmd_plot)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except USER_ERRORS as e:
+        print(f"ntrl {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ntrl {args.cmd}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Evaluation: the time field's error against fast marching, and planners on problem sets."""
+from __future__ import annotations
+
+import statistics
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from .baselines.fmm import fmm_travel_time, grid_centres, grid_points
+from .model.timefield import TimeField
+from .planners.base import Planner, PlanResult
+from .robot import Robot
+from .speed import SpeedField
+
+
+@torch.inference_mode()
+def field_on_grid(model: TimeField, robot: Robot, goal: np.ndarray, n: int, ctx=None,
+                  chunk: int = 65536) -> np.ndarray:
+    """T(x_i, goal) at the n^dim cell centres (unit coords, array axes in coordinate order)."""
+    axes = grid_centres(robot, n)
+    pts = grid_points(axes)
+    g = torch.as_tensor(goal, dtype=torch.float32)
+    out = []
+    for i in range(0, len(pts), chunk):
+        q = torch.as_tensor(pts[i:i + chunk], dtype=torch.float32)
+        out.append(model(q, g.expand_as(q), ctx).numpy())
+    return np.concatenate(out).reshape([len(a) for a in axes])
+
+
+def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarray, n: int,
+              ctx=None) -> dict[str, float]:
+    """Mean absolute and relative error of T against fast marching over the reachable free cells,
+    averaged over ``goals`` (G, dof); unit time. rel = mean|T - T_fmm| / mean(T_fmm)."""
+    abs_errs, rel_errs = [], []
+    for goal in np.atleast_2d(goals):
+        ref = fmm_travel_time(robot, speed, goal, n).T
+        ok = np.isfinite(ref)
+        t = field_on_grid(model, robot, goal, n, ctx)
+        err = np.abs(t[ok] - ref[ok])
+        abs_errs.append(float(err.mean()))
+        rel_errs.append(float(err.mean() / max(ref[ok].mean(), 1e-12)))
+    return {"abs_error": float(np.mean(abs_errs)), "rel_error": float(np.mean(rel_errs))}
+
+
+def default_eval_goals(robot: Robot, count: int = 3, seed: int = 7) -> np.ndarray:
+    """A few fixed free goals, well clear of obstacles, for repeatable error numbers."""
+    rng = np.random.default_rng(seed)
+    for margin in (0.03, 0.01, 0.0):
+        q = rng.uniform(robot.lower, robot.upper, size=(4000, robot.dof))
+        q = q[robot.exact_clearance(q) > margin]
+        if len(q) >= count:
+            return q[:count]
+    raise ValueError("no free space to place evaluation goals")
+
+
+def summarise(results: Sequence[PlanResult]) -> dict:
+    """Success rate, median and mean time, mean length of the successes, who solved what."""
+    n = len(results)
+    ok = [r for r in results if r.success]
+    times = [r.planning_time_s for r in results]
+    by: dict[str, int] = {}
+    for r in ok:
+        by[r.planner] = by.get(r.planner, 0) + 1
+    return {
+        "problems": n,
+        "success_rate": len(ok) / n if n else 0.0,
+        "median_time_s": statistics.median(times) if times else float("nan"),
+        "mean_time_s": statistics.fmean(times) if times else float("nan"),
+        "mean_length": statistics.fmean([r.length for r in ok]) if ok else float("nan"),
+        "solved_by": by,
+    }
+
+
+def run_problems(planner: Planner, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None,
+                 batch: bool = False) -> list[PlanResult]:
+    """Plan each problem (one at a time: latency as a service sees it) or all at once (batch)."""
+    if batch:
+        return planner.plan_batch(starts, goals, time_limit)
+    return [planner.plan(s, g, time_limit) for s, g in zip(starts, goals)]

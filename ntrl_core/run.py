@@ -1,0 +1,124 @@
+"""The high-level API: a trained run directory (scene, robot, speed, model) and its planners.
+
+RUN/ holds checkpoint.pt, config.yaml (the RunConfig used), log.jsonl (one record per epoch),
+run.json (what was trained on and how it went) and scene/ (a copy of the scene file and its
+assets, so a run stays usable when the original files move).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from .checkpoint import load_checkpoint
+from .config import RunConfig
+from .model.timefield import FieldCostToGo, TimeField
+from .planners.base import Planner
+from .robot import PointRobot
+from .scene.base import Scene, SceneError
+from .scene.io import load_scene
+from .speed import SpeedField
+
+PLANNERS = ("mppi", "gradient", "fallback", "rrtconnect", "prm", "fmm")
+ASSET_KEYS = ("image", "mesh", "points")
+
+
+class RunError(ValueError):
+    """A run directory is missing or incomplete."""
+
+
+def copy_scene(scene_path: str | Path, dest: str | Path) -> Path:
+    """Copy a scene YAML and the files it references into dest/; returns the new YAML path."""
+    src = Path(scene_path)
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    try:
+        data = yaml.safe_load(src.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise SceneError(f"cannot read scene {src}: {e}") from None
+    if isinstance(data, dict):
+        for key in ASSET_KEYS:
+            if isinstance(data.get(key), str):
+                asset = (src.parent / data[key]).resolve()
+                if asset.is_file():
+                    shutil.copy2(asset, dest / asset.name)
+                    data[key] = asset.name
+    out = dest / src.name
+    out.write_text(yaml.safe_dump(data, sort_keys=False))
+    return out
+
+
+@dataclass
+class Run:
+    path: Path
+    scene: Scene
+    robot: PointRobot
+    speed: SpeedField
+    model: TimeField
+    config: RunConfig
+
+    @classmethod
+    def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
+        p = Path(run_dir)
+        if not p.is_dir():
+            raise RunError(f"run directory {p} does not exist")
+        meta_path = p / "run.json"
+        if not meta_path.is_file():
+            raise RunError(f"{p} is not an ntrl run (no run.json); make one with `ntrl train`")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise RunError(f"{meta_path} is corrupt: {e}") from None
+        scene = load_scene(p / meta["scene"])
+        model, ck = load_checkpoint(p / "checkpoint.pt", device=device)
+        cfg = RunConfig.from_dict(ck["run_config"])
+        robot = PointRobot(scene)
+        if model.dof != robot.dof:
+            raise RunError(f"checkpoint has {model.dof} DOF but the scene has {robot.dof}")
+        speed = SpeedField(robot, cfg.speed, scene.kind)
+        return cls(p, scene, robot, speed, model, cfg)
+
+    def cost_to_go(self) -> FieldCostToGo:
+        ctx = None
+        if self.model.encoder is not None:
+            cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
+            with torch.no_grad():
+                ctx = self.model.encode_cloud(cloud)
+        return FieldCostToGo(self.model, ctx)
+
+    def planner(self, name: str = "mppi") -> Planner:
+        return make_planner(name, self.robot, self.speed, self.cost_to_go())
+
+
+def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:
+    """One of PLANNERS over ``robot``; the learned planners need ``cost`` (a CostToGo)."""
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
+    if name in ("mppi", "gradient", "fallback") and cost is None:
+        raise ValueError(f"planner {name!r} needs a trained field")
+    if name == "mppi":
+        from .planners.mppi import MPPIPlanner
+
+        return MPPIPlanner(robot, cost)
+    if name == "gradient":
+        from .planners.gradient import GradientPlanner
+
+        return GradientPlanner(robot, cost)
+    if name == "fallback":
+        from .baselines.ompl_planners import OMPLPlanner
+        from .planners.fallback import FallbackPlanner
+        from .planners.mppi import MPPIPlanner
+
+        return FallbackPlanner(MPPIPlanner(robot, cost), OMPLPlanner(robot, "rrtconnect"))
+    if name in ("rrtconnect", "prm"):
+        from .baselines.ompl_planners import OMPLPlanner
+
+        return OMPLPlanner(robot, name)
+    from .planners.fmm_planner import FMMPlanner
+
+    return FMMPlanner(robot, speed)

@@ -1,0 +1,111 @@
+"""Benchmark 2: planning on cluttered 3D and indoor scenes: success rate, planning time, path
+length for the learned planners (MPPI, gradient, fallback), NTFields / P-NTFields runs when
+given, RRTConnect, PRM and fast marching, on the same problems and the same exact validity check.
+
+    python scripts/bench_planning.py RUN [RUN ...] [--problems 100] [--ntf NTF_RUN ...] --json out.json
+
+Each RUN is a trained run directory (`ntrl train`). Problems: seeded pairs of free points
+(clearance > 0.01 unit) at least 0.2 unit apart. Times are per problem, one problem at a time
+(what a service sees), plus MPPI batched over all problems (amortised per problem).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from ntrl_core.evaluate import summarise  # noqa: E402
+from ntrl_core.run import Run, make_planner  # noqa: E402
+
+
+def problems(run: Run, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    s, g = [], []
+    while len(s) < n:
+        a = run.scene.sample_free(4 * n, rng, margin=0.01)
+        b = run.scene.sample_free(4 * n, rng, margin=0.01)
+        keep = np.linalg.norm(a - b, axis=1) > 0.2
+        s.extend(a[keep])
+        g.extend(b[keep])
+    return np.array(s[:n]), np.array(g[:n])
+
+
+def run_planner(planner, starts, goals, time_limit):
+    return [planner.plan(a, b, time_limit) for a, b in zip(starts, goals)]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--ntf", nargs="*", default=[], help="NTF runs, one per RUN, same order (optional)")
+    ap.add_argument("--pntf", nargs="*", default=[], help="P-NTF runs, one per RUN, same order (optional)")
+    ap.add_argument("--problems", type=int, default=100)
+    ap.add_argument("--planners", nargs="+", default=["mppi", "gradient", "fallback", "rrtconnect", "prm", "fmm"])
+    ap.add_argument("--time-limit", type=float, default=30.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    torch.set_num_threads(torch.get_num_threads())
+    report = {"meta": {"date": time.strftime("%Y-%m-%d"), "machine": platform.processor() or platform.machine(),
+                       "threads": torch.get_num_threads(), "torch": torch.__version__,
+                       "command": " ".join(sys.argv)}, "scenes": {}}
+    for i, rd in enumerate(a.runs):
+        run = Run.load(rd)
+        starts, goals = problems(run, a.problems, a.seed)
+        scene_rep = {}
+        extra = {}
+        if i < len(a.ntf):
+            extra["ntf"] = Run.load(a.ntf[i])
+        if i < len(a.pntf):
+            extra["pntf"] = Run.load(a.pntf[i])
+        jobs = [(p, run.planner(p)) for p in a.planners]
+        jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go())) for k, r in extra.items()]
+        results = {}
+        for name, planner in jobs:
+            t0 = time.perf_counter()
+            res = run_planner(planner, starts, goals, a.time_limit)
+            results[name] = res
+            sm = summarise(res)
+            sm["wall_s"] = time.perf_counter() - t0
+            scene_rep[name] = sm
+            print(f"{run.scene.name:10s} {name:10s} SR {sm['success_rate']:6.1%}"
+                  f"  median {1e3 * sm['median_time_s']:8.2f} ms"
+                  f"  mean length {sm['mean_length'] * run.scene.scale:7.3f}  solved by {sm['solved_by']}", flush=True)
+        if "mppi" in a.planners:
+            planner = run.planner("mppi")
+            t0 = time.perf_counter()
+            res = planner.plan_batch(starts, goals, a.time_limit)
+            dt = time.perf_counter() - t0
+            scene_rep["mppi_batched"] = {**summarise(res), "amortised_time_s": dt / len(starts)}
+            print(f"{run.scene.name:10s} mppi x{len(starts)} batched: {1e3 * dt / len(starts):.2f} ms per problem, "
+                  f"SR {summarise(res)['success_rate']:.1%}", flush=True)
+        # path length against the fast-marching geodesic and RRTConnect, problem by problem
+        if "fmm" in results:
+            for name, res in results.items():
+                ratios = [r.length / f.length for r, f in zip(res, results["fmm"]) if r.success and f.success]
+                if ratios:
+                    scene_rep[name]["length_vs_fmm_median"] = statistics.median(ratios)
+                    scene_rep[name]["length_vs_fmm_mean"] = statistics.fmean(ratios)
+        if "rrtconnect" in results:
+            for name, res in results.items():
+                ratios = [r.length / f.length for r, f in zip(res, results["rrtconnect"]) if r.success and f.success]
+                if ratios:
+                    scene_rep[name]["length_vs_rrtconnect_mean"] = statistics.fmean(ratios)
+        for k in scene_rep:
+            scene_rep[k]["mean_length"] = scene_rep[k]["mean_length"] * run.scene.scale
+        report["scenes"][run.scene.name] = scene_rep
+    if a.json:
+        Path(a.json).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""The `ntrl` command line end to end on a small scene, and every bad input exiting cleanly."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ntrl_core.cli import main
+
+SCENE = """dim: 2
+bounds: [[0, 0], [4, 2]]
+kind: maze
+boxes:
+  - {center: [2.0, 0.7], size: [0.4, 1.4]}
+"""
+TINY = """model: {n_freq: 16, width: 32, blocks: 1, latent: 64}
+samples: {n_pairs: 3000}
+train: {batch_size: 256, steps_per_epoch: 4, lr: 0.003}
+"""
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    (d / "scene.yaml").write_text(SCENE)
+    (d / "tiny.yaml").write_text(TINY)
+    rc = main(["train", str(d / "scene.yaml"), "--out", str(d / "run"), "--config", str(d / "tiny.yaml"),
+               "--epochs", "3", "--seed", "1", "--quiet"])
+    assert rc == 0
+    return d
+
+
+def test_train_writes_a_complete_run(run, capsys):
+    r = run / "run"
+    for f in ("checkpoint.pt", "config.yaml", "log.jsonl", "run.json", "scene/scene.yaml"):
+        assert (r / f).is_file(), f
+    assert len((r / "log.jsonl").read_text().splitlines()) == 3
+    assert json.loads((r / "run.json").read_text())["epochs_run"] == 3
+
+
+def test_field_follows_the_grid_convention(run, capsys):
+    t, s = run / "T.npy", run / "S.npy"
+    assert main(["field", str(run / "run"), "--goal", "0.5", "1.0", "--grid", "20", "--out", str(t),
+                 "--speed-out", str(s)]) == 0
+    T, S = np.load(t), np.load(s)
+    assert T.shape == S.shape == (20, 20)
+    # cell centres x_i = lo + (i + 0.5)(hi - lo)/N: the box spans x in [1.8, 2.2], y in [0, 1.4]
+    xs = 0 + (np.arange(20) + 0.5) * 4 / 20
+    ys = 0 + (np.arange(20) + 0.5) * 2 / 20
+    inside = (np.abs(xs[:, None] - 2.0) < 0.2) & (ys[None, :] < 1.4)
+    assert np.all(np.isnan(T[inside])) and np.all(np.isnan(S[inside]))
+    assert np.all(np.isfinite(T[~inside])) and np.all((S[~inside] > 0) & (S[~inside] <= 1))
+
+
+@pytest.mark.parametrize("planner", ["rrtconnect", "fmm", "fallback", "mppi", "gradient", "prm"])
+def test_plan_prints_one_json_object_with_a_validated_path(run, capsys, planner):
+    rc = main(["plan", str(run / "run"), "--start", "0.5", "0.5", "--goal", "3.5", "0.5", "--planner", planner])
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"success", "path", "length", "planning_time_s", "planner", "error"}
+    if planner in ("rrtconnect", "fmm", "fallback", "prm"):  # complete planners must solve it
+        assert out["success"] and rc == 0
+    if out["success"]:
+        path = np.array(out["path"])
+        assert np.allclose(path[0], [0.5, 0.5]) and np.allclose(path[-1], [3.5, 0.5])
+        # the wall forces a detour over its top (y > 1.4)
+        assert path[:, 1].max() > 1.4
+        assert out["length"] == pytest.approx(np.linalg.norm(np.diff(path, axis=0), axis=1).sum(), rel=1e-6)
+        assert out["error"] is None
+
+
+def test_eval_writes_results_and_summary(run, capsys):
+    p = run / "P.json"
+    p.write_text(json.dumps({"problems": [{"start": [0.5, 0.5], "goal": [3.5, 1.8]},
+                                          {"start": [0.3, 1.7], "goal": [3.6, 0.3]}]}))
+    assert main(["eval", str(run / "run"), "--problems", str(p), "--planner", "fallback",
+                 "--out", str(run / "R.json")]) == 0
+    r = json.loads((run / "R.json").read_text())
+    assert len(r["results"]) == 2 and r["summary"]["success_rate"] == 1.0
+    assert {"success_rate", "median_time_s", "mean_time_s", "mean_length"} <= set(r["summary"])
+
+
+def test_fmm_error_and_plot(run, capsys):
+    assert main(["fmm-error", str(run / "run"), "--grid", "24", "--goals", "1"]) == 0
+    e = json.loads(capsys.readouterr().out)
+    assert e["mean_abs_error"] >= 0 and e["mean_rel_error"] >= 0
+    fig = run / "fig.png"
+    assert main(["plot", str(run / "run"), "--goal", "0.5", "1.0", "--out", str(fig), "--grid", "24"]) == 0
+    assert fig.stat().st_size > 10_000
+
+
+BAD = [
+    (["plan", "{run}", "--start", "0.5", "0.5", "0.5", "--goal", "3.5", "0.5"], "needs 2 numbers"),
+    (["plan", "{run}", "--start", "-1", "0.5", "--goal", "3.5", "0.5"], "outside the scene bounds"),
+    (["plan", "{run}", "--start", "2.0", "0.5", "--goal", "3.5", "0.5"], "inside an obstacle"),
+    (["plan", "{dir}/nowhere", "--start", "1", "1", "--goal", "2", "2"], "does not exist"),
+    (["train", "{dir}/missing.yaml", "--out", "{dir}/x"], "not found"),
+    (["train", "{dir}/bad.yaml", "--out", "{dir}/x"], "YAML"),
+    (["eval", "{run}", "--problems", "{dir}/bad.json", "--out", "{dir}/o.json"], "not valid JSON"),
+    (["field", "{run}", "--goal", "2.0", "0.5", "--grid", "8", "--out", "{dir}/t.npy"], "inside an obstacle"),
+]
+
+
+@pytest.mark.parametrize("argv,msg", BAD)
+def test_bad_input_exits_non_zero_with_one_clear_line(run, capsys, argv, msg):
+    (run / "bad.yaml").write_text("dim: 2\nbounds: [[0, 0], [1, 1]\n")
+    (run / "bad.json").write_text("{not json")
+    argv = [a.format(run=run / "run", dir=run) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and msg in err and "Traceback" not in err
+
+
+def test_corrupt_checkpoint_is_reported_not_raised(run, capsys, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(run / "run", broken)
+    (broken / "checkpoint.pt").write_bytes(b"\x00garbage")
+    assert main(["plan", str(broken), "--start", "0.5", "0.5", "--goal", "3.5", "0.5"]) == 2
+    assert "corrupt" in capsys.readouterr().err
+
+
+def test_console_script_reports_errors_without_traceback(run):
+    p = subprocess.run([sys.executable, "-m", "ntrl_core.cli", "plan", str(run / "run"), "--start", "9", "9",
+                        "--goal", "1", "1"], capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "outside the scene bounds" in p.stderr

@@ -1,0 +1,173 @@
+"""Losses on cases with known answers, a tiny training run that must reach a stated error,
+and checkpoints that load safely or refuse clearly."""
+import numpy as np
+import pytest
+import torch
+
+from ntrl_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ntrl_core.config import ConfigError, RunConfig
+from ntrl_core.losses import Batch, LossConfig, ntrl_loss
+from ntrl_core.model import ModelConfig, TimeField
+from ntrl_core.robot import PointRobot
+from ntrl_core.samples import SampleConfig, make_samples
+from ntrl_core.scene import Scene
+from ntrl_core.speed import SpeedConfig, SpeedField
+from ntrl_core.train import train
+
+torch.set_num_threads(1)
+
+
+class ScaledEuclid:
+    """A stand-in 'model' T = k |q_s - q_g|: the exact free-space field at speed 1/k."""
+
+    def __init__(self, k: float) -> None:
+        self.k = k
+
+    def embed(self, q, ctx=None):
+        return q
+
+    def time_from_embeddings(self, qs, qg, fs, fg):
+        return self.k * (fs - fg).norm(dim=-1)
+
+    def time_grad_embed(self, qs, qg, ctx=None):
+        d = qs - qg
+        n = d.norm(dim=-1)
+        return self.k * n, self.k * d / n[:, None], -self.k * d / n[:, None], qs, qg
+
+
+def _free_batch(n=256, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    qs = torch.rand(n, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4
+    qg = torch.rand(n, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4
+    ones = torch.ones(n, dtype=torch.float64)
+    nrm = torch.nn.functional.normalize(torch.randn(n, 2, generator=g, dtype=torch.float64), dim=-1)
+    return Batch(qs, qg, ones, ones, nrm, nrm)
+
+
+LO, HI = torch.tensor([-0.5, -0.5], dtype=torch.float64), torch.tensor([0.5, 0.5], dtype=torch.float64)
+
+
+def test_exact_free_space_field_has_zero_eikonal_and_td_loss():
+    _, logs = ntrl_loss(ScaledEuclid(1.0), _free_batch(), LossConfig(normal=False), LO, HI)
+    assert float(logs["eikonal"]) < 1e-12
+    assert float(logs["td"]) < 1e-12
+
+
+def test_wrong_speed_is_penalised_by_eikonal_and_td():
+    _, logs = ntrl_loss(ScaledEuclid(2.0), _free_batch(), LossConfig(normal=False), LO, HI)
+    # sqrt(S* |grad T|) = sqrt(2): (sqrt 2 - 1)^2 at both ends
+    assert float(logs["eikonal"]) == pytest.approx(2 * (2**0.5 - 1) ** 2, rel=1e-9)
+    # with T = 2|d|, a step h costs 2h in T but h / S* = h by the speed: residual h per end
+    assert float(logs["td"]) == pytest.approx(2 * 0.02**2, rel=0.05)
+
+
+def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal():
+    b = _free_batch()
+    d = b.qs - b.qg
+    b.ns = -d / d.norm(dim=-1, keepdim=True)  # grad_qs T = +d/|d|, so S* grad T + n = 0
+    b.ng = -b.ns
+    b.ss = b.sg = torch.full_like(b.ss, 0.5)
+    cfg = LossConfig(eikonal=False, td=False, causality=False)
+    # T = 2|d| at S* = 0.5 is exact
+    _, logs = ntrl_loss(ScaledEuclid(2.0), b, cfg, LO, HI)
+    assert float(logs["normal"]) < 1e-20
+    b.ns = -b.ns
+    _, logs = ntrl_loss(ScaledEuclid(2.0), b, cfg, LO, HI)
+    assert float(logs["normal"]) > 1.0
+
+
+def test_causality_weight_downweights_long_pairs():
+    cfg = LossConfig(td=False, normal=False)
+    far = ScaledEuclid(2.0)
+    loss_c, _ = ntrl_loss(far, _free_batch(), cfg, LO, HI)
+    cfg.causality = False
+    loss_nc, _ = ntrl_loss(far, _free_batch(), cfg, LO, HI)
+    assert 0 < float(loss_c) < float(loss_nc)
+
+
+def test_tiny_training_run_learns_free_space_to_stated_error(tmp_path):
+    """Free space with constant speed: T must approach |q_s - q_g| (rel. error below 8 %)."""
+    scene = Scene(2, [0, 0], [1, 1])
+    robot = PointRobot(scene)
+    speed = SpeedField(robot, SpeedConfig(d_min=0.001, d_max=0.002), "generic")  # S* = 1 almost everywhere
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=16, width=48, blocks=1, latent=64, sigma=0.5)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch, cfg.train.lr = 60, 256, 5, 3e-3
+    cfg.samples = SampleConfig(n_pairs=4000, cache_dir=str(tmp_path))
+    samples = make_samples(robot, speed, cfg.samples)
+    model, records = train(robot, samples, cfg, tmp_path / "run", progress=False)
+    g = torch.Generator().manual_seed(9)
+    qs, qg = torch.rand(500, 2, generator=g) * 0.8 - 0.4, torch.rand(500, 2, generator=g) * 0.8 - 0.4
+    with torch.no_grad():
+        rel = float((model(qs, qg) - (qs - qg).norm(dim=-1)).abs().mean() / (qs - qg).norm(dim=-1).mean())
+    assert rel < 0.08, rel
+    assert records[-1]["loss"] < records[0]["loss"]
+    assert (tmp_path / "run" / "log.jsonl").read_text().count("\n") == len(records)
+    # the checkpoint round-trips to the same field
+    loaded, meta = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    with torch.no_grad():
+        assert torch.allclose(loaded(qs, qg), model(qs, qg))
+    assert meta["run_config"]["model"]["width"] == 48
+
+
+def test_samples_are_cached_and_repeatable(tmp_path):
+    scene = Scene(2, [0, 0], [1, 1])
+    robot = PointRobot(scene)
+    speed = SpeedField(robot, SpeedConfig(), "maze")
+    cfg = SampleConfig(n_pairs=1000, cache_dir=str(tmp_path))
+    a = make_samples(robot, speed, cfg)
+    assert len(list(tmp_path.glob("samples-*.npz"))) == 1
+    b = make_samples(robot, speed, cfg)
+    assert torch.equal(a.qs, b.qs) and torch.equal(a.ns, b.ns)
+    lo, hi = torch.tensor(robot.lower, dtype=torch.float32), torch.tensor(robot.upper, dtype=torch.float32)
+    assert torch.all(a.qg >= lo - 1e-6) and torch.all(a.qg <= hi + 1e-6)
+    # near-obstacle share: walls are obstacles, so about half the starts lie in the band
+    d = torch.minimum(a.qs - lo, hi - a.qs).amin(-1)
+    d2 = torch.minimum(a.qg - lo, hi - a.qg).amin(-1)
+    band = ((d > 0.0025) & (d < 0.025)) | ((d2 > 0.0025) & (d2 < 0.025))
+    assert band.float().mean() > 0.45
+
+
+def test_corrupt_or_foreign_checkpoints_are_refused(tmp_path):
+    m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16))
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, m, RunConfig(model=ModelConfig(n_freq=8, width=16, blocks=1, latent=16)).to_dict())
+    load_checkpoint(good)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(bad)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(garbage)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError, match="not an ntrl checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_pickled_code_in_a_checkpoint_is_never_run(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (exec, ("raise SystemExit('pwned')",))
+
+    p = tmp_path / "evil.pt"
+    torch.save({"format": "ntrl-checkpoint-v1", "x": Evil()}, p)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(p)
+
+
+def test_config_rejects_unknown_keys(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("train: {epochs: 3, learning_rate: 1}\n")
+    with pytest.raises(ConfigError, match="learning_rate"):
+        RunConfig.from_yaml(p)
+    p.write_text("train: [1, 2]\n")
+    with pytest.raises(ConfigError, match="mapping"):
+        RunConfig.from_yaml(p)
+    p.write_text("model: {width: 64}\n")
+    assert RunConfig.from_yaml(p).model.width == 64
+    assert np.isclose(RunConfig.from_yaml(p).train.lr, 5e-4)

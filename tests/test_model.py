@@ -1,0 +1,127 @@
+"""Time-field network: metric properties, input gradients (tangent path vs autograd vs finite
+differences), point-cloud conditioning."""
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ntrl_core.model import ModelConfig, TimeField
+from ntrl_core.model.metrics import METRICS, L1LInf, make_metric
+
+torch.set_num_threads(1)
+SMALL = dict(n_freq=16, width=32, blocks=1, latent=64)
+
+
+def _model(dof=2, **kw):
+    return TimeField(dof, ModelConfig(**{**SMALL, **kw})).double()
+
+
+coords = st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(coords)
+def test_l1linf_model_is_a_metric(v):
+    m = _model()
+    a, b, c = (torch.tensor(v[i:i + 2], dtype=torch.float64)[None] for i in (0, 2, 4))
+    tab, tba = m(a, b), m(b, a)
+    assert float(tab.detach()) >= 0
+    assert torch.allclose(tab, tba, atol=1e-12)  # symmetry
+    # triangle inequality holds exactly for the unsmoothed L1-of-Linf; the smoothing adds at most
+    # c * groups * (ln(b)/k + sqrt(eps)) of slack per term
+    slack = 0.2 * 8 * (np.log(8) / 10 + 1e-3) * 2
+    with torch.no_grad():
+        assert float(m(a, c)) <= float(m(a, b) + m(b, c)) + slack
+
+
+def test_exact_l1linf_satisfies_triangle_inequality():
+    g = torch.Generator().manual_seed(0)
+    x, y, z = (torch.randn(500, 64, generator=g, dtype=torch.float64) for _ in range(3))
+
+    def d(a, b):  # the unsmoothed metric
+        return (a - b).abs().reshape(-1, 8, 8).amax(-1).sum(-1)
+
+    assert torch.all(d(x, z) <= d(x, y) + d(y, z) + 1e-12)
+    assert torch.all(d(x, x) == 0) and torch.allclose(d(x, y), d(y, x))
+
+
+def test_smoothed_l1linf_tracks_the_exact_metric():
+    met = L1LInf(8, 8, scale=1.0)
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.randn(200, 64, generator=g), torch.randn(200, 64, generator=g)
+    exact = (x - y).abs().reshape(-1, 8, 8).amax(-1).sum(-1)
+    approx = met(x, y)
+    # smooth max lies within [max - ln(b)/k, max] (+ the |.| smoothing)
+    assert torch.all(approx <= exact + 8 * 1e-3 + 1e-5)
+    assert torch.all(approx >= exact - 8 * np.log(8) / 10 - 1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(METRICS))
+def test_every_metric_is_zero_on_the_diagonal_and_non_negative(name):
+    met = make_metric(name, 64, 0.2).double()
+    g = torch.Generator().manual_seed(2)
+    x, y = torch.randn(50, 64, generator=g, dtype=torch.float64), torch.randn(50, 64, generator=g, dtype=torch.float64)
+    assert torch.all(met(x, y) >= -1e-12)
+    assert float(met(x, x).abs().max()) < 0.01 * float(met(x, y).mean())
+
+
+@pytest.mark.parametrize("cfg", [
+    dict(), dict(metric="euclidean"), dict(metric="iqe"), dict(metric="pqe"), dict(metric="mrn"),
+    dict(metric="deepnorm"), dict(point_cloud=True, tokens=8, token_dim=16), dict(kind="ntf"),
+])
+@pytest.mark.parametrize("dof", [2, 3])
+def test_tangent_gradients_match_autograd(cfg, dof):
+    m = _model(dof, **cfg)
+    g = torch.Generator().manual_seed(3)
+    qs = torch.rand(7, dof, generator=g, dtype=torch.float64) - 0.5
+    qg = torch.rand(7, dof, generator=g, dtype=torch.float64) - 0.5
+    cloud = torch.rand(40, dof, generator=g, dtype=torch.float64) - 0.5
+    ctx = m.encode_cloud(cloud) if cfg.get("point_cloud") else None
+    t, gs, gg = m.time_and_grad(qs, qg, ctx)
+    t2, gs2, gg2 = m.time_and_grad_autograd(qs, qg, ctx)
+    assert torch.allclose(t, t2, atol=1e-12)
+    assert torch.allclose(gs, gs2, atol=1e-9) and torch.allclose(gg, gg2, atol=1e-9)
+
+
+def test_input_gradient_matches_finite_differences():
+    m = _model(3)
+    g = torch.Generator().manual_seed(4)
+    qs = torch.rand(5, 3, generator=g, dtype=torch.float64) - 0.5
+    qg = torch.rand(5, 3, generator=g, dtype=torch.float64) - 0.5
+    _, gs, gg = m.time_and_grad(qs, qg)
+    h = 1e-6
+    for k in range(3):
+        e = torch.zeros(3, dtype=torch.float64)
+        e[k] = h
+        fd_s = (m(qs + e, qg) - m(qs - e, qg)) / (2 * h)
+        fd_g = (m(qs, qg + e) - m(qs, qg - e)) / (2 * h)
+        assert torch.allclose(gs[:, k], fd_s, atol=1e-6)
+        assert torch.allclose(gg[:, k], fd_g, atol=1e-6)
+
+
+def test_weight_gradients_through_the_tangent_path_match_double_backward():
+    """The loss differentiates grad_q T w.r.t. the weights: both paths must agree there too."""
+    m = _model(2)
+    g = torch.Generator().manual_seed(5)
+    qs = torch.rand(6, 2, generator=g, dtype=torch.float64) - 0.5
+    qg = torch.rand(6, 2, generator=g, dtype=torch.float64) - 0.5
+    grads = []
+    for fn in (m.time_and_grad, m.time_and_grad_autograd):
+        m.zero_grad()
+        t, gs, gg = fn(qs, qg)
+        (t.sum() + (gs**2).sum() + gg.norm(dim=-1).sum()).backward()
+        grads.append(torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
+    assert torch.allclose(grads[0], grads[1], atol=1e-9)
+
+
+def test_point_cloud_conditioning_changes_the_field():
+    m = _model(2, point_cloud=True, tokens=8, token_dim=16)
+    torch.nn.init.normal_(m.attention.wo.weight, std=0.5)  # untrained attention starts as identity
+    g = torch.Generator().manual_seed(6)
+    q = torch.rand(4, 2, generator=g, dtype=torch.float64) - 0.5
+    a = m.encode_cloud(torch.rand(50, 2, generator=g, dtype=torch.float64) - 0.5)
+    b = m.encode_cloud(torch.rand(50, 2, generator=g, dtype=torch.float64) * 0.1)
+    assert not torch.allclose(m(q, -q, a), m(q, -q, b))
+    with pytest.raises(ValueError, match="point cloud"):
+        m.encode_cloud(None)
