@@ -18,6 +18,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config/scenes", glob("config/scenes/*")),
     ],
     # torch is left to the user's install (CPU or CUDA build); any 2.2+ works, which covers
     # the Python 3.12 wheels a ROS 2 Jazzy machine gets.

@@ -169,7 +169,8 @@ def test_fmm_planner_invalid_inputs() -> None:
 
 def test_fmm_planner_unreachable() -> None:
     # a goal enclosed in a ring of discs is cut off from the start
-    ring = [Disc([0.5 + 0.15 * np.cos(t), 0.5 + 0.15 * np.sin(t)], 0.05) for t in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
+    angles = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    ring = [Disc([0.5 + 0.15 * np.cos(t), 0.5 + 0.15 * np.sin(t)], 0.05) for t in angles]
     scene = Scene(2, [0.0, 0.0], [1.0, 1.0], ring)
     robot = PointRobot(scene)
     planner = FMMPlanner(robot, SpeedField(robot, SpeedConfig()), n=64)

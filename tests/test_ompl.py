@@ -112,7 +112,8 @@ def test_discrete_resolution_mode(problem) -> None:
 def test_3d_wall() -> None:
     scene = wall_scene(3)
     robot = PointRobot(scene)
-    r = OMPLPlanner(robot, "rrtconnect").plan(scene.to_unit(np.array([0.1, 0.9, 0.5])), scene.to_unit(np.array([0.9, 0.1, 0.5])), 10.0)
+    start, goal = scene.to_unit(np.array([0.1, 0.9, 0.5])), scene.to_unit(np.array([0.9, 0.1, 0.5]))
+    r = OMPLPlanner(robot, "rrtconnect").plan(start, goal, 10.0)
     assert r.success, r.error
     assert validate_path(robot, r.path).valid
 

@@ -173,7 +173,8 @@ class OMPLPlanner:
         return s
 
     def _to_array(self, path) -> np.ndarray:
-        return np.array([[s[i] for i in range(self.dof)] for s in path.getStates()], dtype=np.float64).reshape(-1, self.dof)
+        states = [[s[i] for i in range(self.dof)] for s in path.getStates()]
+        return np.array(states, dtype=np.float64).reshape(-1, self.dof)
 
     def _check_input(self, q: np.ndarray, what: str) -> str | None:
         if q.shape != (self.dof,):

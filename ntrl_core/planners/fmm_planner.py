@@ -127,7 +127,9 @@ class FMMPlanner:
         goals = np.asarray(goals, dtype=np.float64)
         return [self.plan(s, g, time_limit) for s, g in zip(starts, goals)]
 
-    def _descend(self, f: FMMField, grad: np.ndarray, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, str | None]:
+    def _descend(
+        self, f: FMMField, grad: np.ndarray, start: np.ndarray, goal: np.ndarray
+    ) -> tuple[np.ndarray, str | None]:
         """Normalised gradient descent from start: returns ((N, dof) path ending at goal, error)."""
         h = self.step_cells * float(f.spacing.min())
         reach = max(float(np.linalg.norm(f.spacing)), 2.0 * h)  # "within a cell of the goal"

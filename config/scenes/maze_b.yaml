@@ -1,0 +1,7 @@
+dim: 2
+bounds:
+- [0.0, 0.0]
+- [10.0, 10.0]
+kind: maze
+name: maze_b
+image: maze_b.png

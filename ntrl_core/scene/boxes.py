@@ -1,0 +1,211 @@
+"""Boxes: M axis-aligned or rotated boxes with an exact, vectorised signed distance."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .base import SceneError
+
+_CHUNK = 4096
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions [x, y, z, w] (M, 4) -> rotation matrices (M, 3, 3) (box frame -> world)."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    x, y, z, w = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+def _safe_norm(v: Tensor) -> Tensor:
+    """|v| over the last axis with a zero (not NaN) gradient at v = 0."""
+    return torch.sqrt((v * v).sum(-1).clamp_min(torch.finfo(v.dtype).tiny))
+
+
+class Boxes:
+    """M boxes in scene units. center: (M, dim), size: full edge lengths (M, dim).
+
+    Rotation (optional): 3D ``quaternion`` (M, 4) as [x, y, z, w]; 2D ``angle`` (M,) radians or a
+    ``quaternion`` about z ([0, 0, z, w]). The signed distance is the exact box SDF in each box's
+    frame, min over boxes: exact both in torch (``distance``) and in numpy (``exact_distance``).
+    """
+
+    def __init__(
+        self,
+        center,
+        size,
+        quaternion=None,
+        angle=None,
+    ) -> None:
+        c = np.asarray(center, dtype=np.float64)
+        s = np.asarray(size, dtype=np.float64)
+        if c.ndim == 1:
+            c, s = c[None], s.reshape(1, -1)
+        if c.ndim != 2 or c.shape[1] not in (2, 3) or s.shape != c.shape:
+            raise SceneError(
+                f"boxes: center and size must both be (M, 2) or (M, 3), got {c.shape}, {s.shape}"
+            )
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s))):
+            raise SceneError("boxes: center and size must be finite numbers")
+        if np.any(s <= 0):
+            raise SceneError("boxes: every size entry must be positive")
+        self.dim = int(c.shape[1])
+        m = len(c)
+        self.center = c
+        self.size = s
+        rot = np.broadcast_to(np.eye(self.dim), (m, self.dim, self.dim)).copy()
+        if quaternion is not None and angle is not None:
+            raise SceneError("boxes: give either quaternion or angle, not both")
+        if quaternion is not None:
+            q = np.asarray(quaternion, dtype=np.float64).reshape(-1, 4)
+            if len(q) != m:
+                raise SceneError(f"boxes: {len(q)} quaternions for {m} boxes")
+            n = np.linalg.norm(q, axis=1)
+            if not np.all(np.isfinite(q)) or np.any(np.abs(n - 1) > 1e-3):
+                raise SceneError("boxes: quaternions must be unit length [x, y, z, w]")
+            q = q / n[:, None]
+            r3 = quaternion_to_matrix(q)
+            if self.dim == 2:
+                if np.any(np.abs(q[:, :2]) > 1e-6):
+                    raise SceneError("boxes: a 2D box quaternion must be a rotation about z ([0, 0, z, w])")
+                rot = r3[:, :2, :2]
+            else:
+                rot = r3
+        elif angle is not None:
+            if self.dim != 2:
+                raise SceneError("boxes: angle is for 2D boxes; use a quaternion in 3D")
+            a = np.asarray(angle, dtype=np.float64).reshape(-1)
+            if len(a) != m or not np.all(np.isfinite(a)):
+                raise SceneError(f"boxes: need {m} finite angles")
+            ca, sa = np.cos(a), np.sin(a)
+            rot = np.stack([np.stack([ca, -sa], -1), np.stack([sa, ca], -1)], axis=1)
+        #: (M, dim, dim), columns = box axes in world coordinates
+        self.rotation = rot
+        self.rotated = not np.allclose(rot, np.eye(self.dim))
+        #: (B, M, dim) elements per no-grad chunk: cache-sized chunks are fastest on an idle CPU,
+        #: few large ones are safer on a loaded one (each op is a parallel region)
+        self.chunk_elems = 1 << 22
+        self._cache: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.center)
+
+    def quaternions(self) -> np.ndarray:
+        """(M, 4) [x, y, z, w] of each box's rotation (about z in 2D)."""
+        r = self.rotation
+        if self.dim == 2:
+            half = 0.5 * np.arctan2(r[:, 1, 0], r[:, 0, 0])
+            z = np.zeros_like(half)
+            return np.stack([z, z, np.sin(half), np.cos(half)], -1)
+        out = np.empty((len(r), 4))
+        for i, m in enumerate(r):  # Shepperd's method, branch on the largest diagonal term
+            t = np.trace(m)
+            if t > 0:
+                s = 2 * np.sqrt(1 + t)
+                out[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+            else:
+                k = int(np.argmax(np.diag(m)))
+                j, l_ = (k + 1) % 3, (k + 2) % 3
+                s = 2 * np.sqrt(1 + m[k, k] - m[j, j] - m[l_, l_])
+                v = np.empty(4)
+                v[k] = s / 4
+                v[j] = (m[j, k] + m[k, j]) / s
+                v[l_] = (m[l_, k] + m[k, l_]) / s
+                v[3] = (m[l_, j] - m[j, l_]) / s
+                out[i] = v
+        return out * np.where(out[:, 3:4] < 0, -1.0, 1.0)
+
+    def _tensors(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+        key = (dtype, device)
+        if key not in self._cache:
+            self._cache[key] = tuple(
+                torch.as_tensor(a, dtype=dtype, device=device)
+                for a in (self.center, 0.5 * self.size, self.rotation)
+            )
+        return self._cache[key]
+
+    def distance_per_box(self, x: Tensor) -> Tensor:
+        """Signed distance to each box. x: (B, dim) -> (B, M). Differentiable in x."""
+        c, h, r = self._tensors(x.dtype, x.device)
+        q = self._local(x, c, r).abs() - h
+        return _safe_norm(q.clamp_min(0)) + q.amax(-1).clamp_max(0)
+
+    def distance(self, x: Tensor) -> Tensor:
+        """Signed distance, min over boxes. x: (B, dim) -> (B,). Exact, differentiable in x.
+
+        The nearest box is picked without grad (chunked, in place: cache friendly), then only its
+        SDF is evaluated with grad, so the backward pass is (B, dim), not (B, M, dim).
+        """
+        c, h, r = self._tensors(x.dtype, x.device)
+        with torch.no_grad():
+            xd = x.detach()
+            best = torch.empty(len(x), dtype=torch.long, device=x.device)
+            step = max(1, self.chunk_elems // (len(self) * self.dim))
+            for i in range(0, len(x), step):
+                q = self._local(xd[i : i + step], c, r).abs_().sub_(h)
+                inside = q.amax(-1).clamp_max_(0)
+                best[i : i + step] = q.clamp_min_(0).square_().sum(-1).sqrt_().add_(inside).argmin(-1)
+        local = x - c[best]
+        if self.rotated:
+            local = (local[:, :, None] * r[best]).sum(1)
+        q = local.abs() - h[best]
+        return _safe_norm(q.clamp_min(0)) + q.amax(-1).clamp_max(0)
+
+    def _local(self, x: Tensor, c: Tensor, r: Tensor) -> Tensor:
+        """Box-frame coordinates R^T (x - c). x: (B, dim) -> (B, M, dim)."""
+        m, d = c.shape
+        if self.rotated:  # x R - c R: one (B, dim) x (dim, M dim) matmul
+            off = torch.einsum("md,mde->me", c, r)
+            return (x @ r.permute(1, 0, 2).reshape(d, m * d)).view(-1, m, d) - off
+        return x[:, None, :] - c[None]
+
+    def exact_distance(self, x: np.ndarray) -> np.ndarray:
+        """Exact signed distance in float64. x: (N, dim) -> (N,)."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.dim)
+        out = np.empty(len(x))
+        h = 0.5 * self.size
+        for i in range(0, len(x), _CHUNK):
+            if self.rotated:
+                m, d = self.center.shape
+                r = self.rotation
+                local = (x[i : i + _CHUNK] @ r.transpose(1, 0, 2).reshape(d, m * d)).reshape(-1, m, d)
+                local -= np.einsum("md,mde->me", self.center, r)
+            else:
+                local = x[i : i + _CHUNK, None, :] - self.center[None]
+            q = np.abs(local, out=local)
+            q -= h
+            inside = np.minimum(q.max(-1), 0)
+            np.maximum(q, 0, out=q)
+            out[i : i + _CHUNK] = (np.sqrt(np.einsum("bmd,bmd->bm", q, q)) + inside).min(-1)
+        return out
+
+    def corners(self) -> np.ndarray:
+        """World coordinates of every box corner: (M, 2**dim, dim)."""
+        signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * self.dim, indexing="ij")).reshape(self.dim, -1).T
+        local = signs[None] * (0.5 * self.size)[:, None, :]
+        return self.center[:, None, :] + np.einsum("mke,mde->mkd", local, self.rotation)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        k = self.corners().reshape(-1, self.dim)
+        return k.min(0), k.max(0)
+
+    def surface_samples(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n points uniform (by area / length) on the box surfaces: (n, dim)."""
+        d = self.dim
+        # faces: (box, axis, side); area of a face normal to axis a = prod of the other sizes
+        area = np.stack([np.prod(np.delete(self.size, a, axis=1), axis=1) for a in range(d)], 1)
+        w = np.repeat(area[:, :, None], 2, axis=2).reshape(-1)
+        pick = rng.choice(len(w), size=n, p=w / w.sum())
+        box, rest = np.divmod(pick, 2 * d)
+        axis, side = np.divmod(rest, 2)
+        u = rng.uniform(-0.5, 0.5, size=(n, d))
+        u[np.arange(n), axis] = np.where(side == 1, 0.5, -0.5)
+        local = u * self.size[box]
+        return self.center[box] + np.einsum("ne,nde->nd", local, self.rotation[box])

@@ -1,0 +1,326 @@
+"""Obstacle kinds against brute force, torch vs exact, gradients, and the Scene around them."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ntrl_core.scene import Boxes, Obstacle, OccupancyImage, PointCloud, Scene, SceneError, TriangleMesh
+from ntrl_core.scene.mesh import winding_number
+
+
+def _rect_dist(p, lo, hi):
+    """Brute-force distance from points p (N, 2) to rectangles [lo, hi] (K, 2) -> (N, K)."""
+    q = np.maximum(np.maximum(lo[None] - p[:, None], p[:, None] - hi[None]), 0)
+    return np.linalg.norm(q, axis=-1)
+
+
+# --- boxes -----------------------------------------------------------------------------------
+def _box_brute(x, center, size, rot):
+    """Box SDF by clipping in the box frame (closest point), independent of the max-formula."""
+    local = (x - center) @ rot
+    h = size / 2
+    out = np.linalg.norm(local - np.clip(local, -h, h), axis=-1)
+    inside = np.all(np.abs(local) < h, axis=-1)
+    return np.where(inside, -np.min(h - np.abs(local), axis=-1), out)
+
+
+unit = st.floats(-1, 1, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    c=st.lists(unit, min_size=3, max_size=3),
+    s=st.lists(st.floats(0.05, 1.0), min_size=3, max_size=3),
+    q=st.lists(unit, min_size=4, max_size=4).filter(lambda v: np.linalg.norm(v) > 0.1),
+    p=st.lists(st.floats(-2, 2, allow_nan=False), min_size=3, max_size=3),
+)
+def test_box_sdf_matches_brute_force(c, s, q, p):
+    q = np.array(q) / np.linalg.norm(q)
+    b = Boxes([c], [s], quaternion=[q])
+    x = np.array([p])
+    want = _box_brute(x, np.array(c), np.array(s), b.rotation[0])
+    np.testing.assert_allclose(b.exact_distance(x), want, atol=1e-12)
+    got = b.distance(torch.tensor(x)).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_box_surface_is_zero_and_dense_samples_bound_distance():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(3, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    b = Boxes(rng.uniform(-1, 1, (3, 3)), rng.uniform(0.2, 0.8, (3, 3)), quaternion=q)
+    surf = b.surface_samples(20000, rng)
+    assert np.abs(b.exact_distance(surf)).max() < 1e-12
+    x = rng.uniform(-2, 2, (300, 3))
+    d = b.exact_distance(x)
+    out = d > 0
+    nearest = np.linalg.norm(x[out, None] - surf[None], axis=-1).min(1)
+    assert np.all(nearest >= d[out] - 1e-12)  # a true surface point is never closer than d
+    assert np.all(nearest - d[out] < 0.05)  # and dense samples get close to it
+
+
+def test_box_2d_angle_equals_quaternion_and_roundtrip():
+    a = np.array([0.3, -1.1])
+    b1 = Boxes([[0, 0], [1, 1]], [[1, 0.5], [0.3, 0.6]], angle=a)
+    q = np.stack([np.zeros(2), np.zeros(2), np.sin(a / 2), np.cos(a / 2)], -1)
+    b2 = Boxes([[0, 0], [1, 1]], [[1, 0.5], [0.3, 0.6]], quaternion=q)
+    x = np.random.default_rng(1).uniform(-1, 2, (500, 2))
+    np.testing.assert_allclose(b1.exact_distance(x), b2.exact_distance(x), atol=1e-12)
+    np.testing.assert_allclose(b1.quaternions(), q, atol=1e-12)
+    want = np.minimum(*[_box_brute(x, b1.center[i], b1.size[i], b1.rotation[i]) for i in range(2)])
+    np.testing.assert_allclose(b1.exact_distance(x), want, atol=1e-12)
+    np.testing.assert_allclose(b1.distance(torch.tensor(x)).numpy(), want, atol=1e-12)
+
+
+def test_box_quaternion_roundtrip_3d():
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.sign(q[:, 3:4])
+    b = Boxes(np.zeros((50, 3)), np.ones((50, 3)), quaternion=q)
+    np.testing.assert_allclose(b.quaternions(), q, atol=1e-10)
+
+
+def test_box_gradcheck_and_bounds():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(4, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    b = Boxes(rng.uniform(-1, 1, (4, 3)), rng.uniform(0.2, 0.8, (4, 3)), quaternion=q)
+    x = torch.tensor(rng.uniform(-1.5, 1.5, (20, 3)), requires_grad=True)
+    assert torch.autograd.gradcheck(b.distance, (x,), eps=1e-7, atol=1e-5)
+    lo, hi = b.bounds()
+    k = b.corners().reshape(-1, 3)
+    assert np.all(k >= lo - 1e-12) and np.all(k <= hi + 1e-12)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(center=[[0, 0, 0]], size=[[1, -1, 1]]),
+        dict(center=[[0, 0, 0]], size=[[1, 1]]),
+        dict(center=[[0, 0, 0]], size=[[1, 1, 1]], quaternion=[[0, 0, 0, 0]]),
+        dict(center=[[0, 0, 0]], size=[[1, 1, 1]], quaternion=[[0, 0, 0, 2]]),
+        dict(center=[[0, 0]], size=[[1, 1]], quaternion=[[1, 0, 0, 0]]),
+    ],
+)
+def test_box_rejects_bad_input(kw):
+    with pytest.raises(SceneError):
+        Boxes(**kw)
+
+
+# --- occupancy image -------------------------------------------------------------------------
+def _image_brute(im: OccupancyImage, x: np.ndarray) -> np.ndarray:
+    h, w = im.occupied.shape
+    px, py = im.pixel
+    r, c = np.mgrid[0:h, 0:w]
+    lo = np.stack([im.lower[0] + c * px, im.upper[1] - (r + 1) * py], -1).reshape(-1, 2)
+    hi = lo + im.pixel
+    occ = im.occupied.reshape(-1)
+    d_obs = _rect_dist(x, lo[occ], hi[occ]).min(1) if occ.any() else np.full(len(x), np.inf)
+    d_free = _rect_dist(x, lo[~occ], hi[~occ]).min(1) if (~occ).any() else np.full(len(x), np.inf)
+    # the plane outside the image is free too
+    to_border = np.minimum(x - im.lower, im.upper - x).min(1)
+    inside_img = to_border > 0
+    d_free = np.where(inside_img, np.minimum(d_free, to_border), 0.0)
+    ins = im.inside(x)
+    return np.where(ins, -d_free, d_obs)
+
+
+@pytest.mark.parametrize(
+    "seed,shape,upper", [(0, (13, 17), (3.0, 1.0)), (1, (20, 9), (1.0, 5.0)), (2, (30, 30), (1, 1))]
+)
+def test_image_matches_brute_force(seed, shape, upper):
+    rng = np.random.default_rng(seed)
+    occ = rng.uniform(size=shape) < 0.35
+    im = OccupancyImage(occ, [0.0, 0.0], upper)
+    x = rng.uniform(-0.3, np.array(upper) + 0.3, (3000, 2))
+    want = _image_brute(im, x)
+    np.testing.assert_allclose(im.exact_distance(x), want, atol=1e-12)
+    np.testing.assert_allclose(im.distance(torch.tensor(x)).numpy(), want, atol=1e-12)
+
+
+def test_image_sparse_obstacles_far_points_exact():
+    """A few isolated pixels: the k nearest centres are not enough, certification must grow k."""
+    occ = np.zeros((64, 64), dtype=bool)
+    occ[[3, 40, 60, 10, 50], [5, 30, 2, 60, 50]] = True
+    occ[20:24, 20:60] = True
+    im = OccupancyImage(occ, [0, 0], [2.0, 1.0])
+    x = np.random.default_rng(0).uniform(-1, 3, (4000, 2))
+    np.testing.assert_allclose(im.exact_distance(x), _image_brute(im, x), atol=1e-12)
+
+
+def test_image_from_file_orientation_and_gradcheck(tmp_path):
+    from PIL import Image
+
+    g = np.full((10, 20), 255, dtype=np.uint8)
+    g[0, 0] = 0  # top-left pixel: upper y bound, lower x bound
+    g[9, 19] = 100  # bottom-right, darker than 128
+    g[5, 5] = 200  # light gray: free
+    Image.fromarray(np.stack([g] * 3, -1)).save(tmp_path / "a.png")
+    im = OccupancyImage.from_file(tmp_path / "a.png", [0, 0], [2, 1])
+    assert im.occupied.sum() == 2
+    assert im.inside(np.array([[0.05, 0.95], [1.95, 0.05]])).all()
+    assert not im.inside(np.array([[0.55, 0.45]])).any()
+    x = torch.tensor([[0.4, 0.7], [1.5, 0.3], [0.05, 0.93], [1.2, 0.8]], dtype=torch.float64)
+    x.requires_grad_(True)
+    assert torch.autograd.gradcheck(im.distance, (x,), eps=1e-7, atol=1e-6)
+    s = im.surface_samples(500, np.random.default_rng(0))
+    assert np.abs(im.exact_distance(s)).max() < 1e-12
+    lo, hi = im.bounds()
+    np.testing.assert_allclose([lo, hi], [[0, 0], [2, 1]], atol=1e-12)
+
+
+def test_image_errors(tmp_path):
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(SceneError, match="cannot read image"):
+        OccupancyImage.from_file(tmp_path / "bad.png", [0, 0], [1, 1])
+    with pytest.raises(SceneError, match="not found"):
+        OccupancyImage.from_file(tmp_path / "none.png", [0, 0], [1, 1])
+
+
+# --- triangle mesh ---------------------------------------------------------------------------
+def _mesh_parts():
+    a = trimesh.creation.icosphere(subdivisions=1, radius=0.4).apply_translation([0.5, 0.2, 0.1])
+    b = trimesh.creation.box(extents=[0.5, 0.3, 0.9]).apply_translation([-0.4, -0.2, 0.0])
+    return trimesh.util.concatenate([a, b])
+
+
+def _mesh_brute(m: trimesh.Trimesh, x: np.ndarray) -> np.ndarray:
+    tri = m.triangles
+    n, f = len(x), len(tri)
+    cp = trimesh.triangles.closest_point(np.repeat(tri[None], n, 0).reshape(-1, 3, 3), np.repeat(x, f, 0))
+    return np.linalg.norm(cp.reshape(n, f, 3) - x[:, None], axis=-1).min(1)
+
+
+def test_mesh_exact_matches_brute_force_and_sign():
+    m = _mesh_parts()
+    ob = TriangleMesh(m.vertices, m.faces, n_samples=20000)
+    assert ob.watertight
+    rng = np.random.default_rng(0)
+    near = ob.surface_samples(100, rng) + rng.normal(0, 0.01, (100, 3))
+    x = np.concatenate([rng.uniform(-1.2, 1.2, (400, 3)), near])
+    want = _mesh_brute(m, x)
+    np.testing.assert_allclose(ob.unsigned_distance(x), want, atol=1e-12)
+    inside = np.abs(winding_number(x, m.triangles)) > 0.5
+    d = ob.exact_distance(x)
+    np.testing.assert_array_equal(d < 0, inside)
+    np.testing.assert_allclose(np.abs(d), want, atol=1e-12)
+
+
+def test_mesh_torch_within_sample_spacing_and_exact_mode():
+    m = _mesh_parts()
+    ob = TriangleMesh(m.vertices, m.faces, n_samples=20000)
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1.2, 1.2, (2000, 3))
+    exact = ob.exact_distance(x)
+    got = ob.distance(torch.tensor(x)).numpy()
+    far = np.abs(exact) > ob.sample_spacing
+    np.testing.assert_array_equal(np.sign(got[far]), np.sign(exact[far]))
+    err = np.abs(got) - np.abs(exact)
+    assert err.min() >= -1e-12 and err.max() <= ob.sample_spacing + 1e-12
+    ex = TriangleMesh(m.vertices, m.faces, n_samples=2000, torch_mode="exact")
+    xt = torch.tensor(x[:50], requires_grad=True)
+    np.testing.assert_allclose(ex.distance(xt).detach().numpy(), exact[:50], atol=1e-12)
+    assert torch.autograd.gradcheck(ex.distance, (xt,), eps=1e-7, atol=1e-5)
+
+
+def test_mesh_open_surface_is_unsigned_and_file_errors(tmp_path):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=float)
+    ob = TriangleMesh(v, [[0, 1, 2], [1, 3, 2]])
+    assert not ob.watertight
+    x = np.array([[0.5, 0.5, -0.3], [0.5, 0.5, 0.2], [2, 0.5, 0]])
+    np.testing.assert_allclose(ob.exact_distance(x), [0.3, 0.2, 1.0], atol=1e-12)
+    (tmp_path / "bad.obj").write_text("this is not\na mesh\n")
+    with pytest.raises(SceneError, match="bad.obj"):
+        TriangleMesh.from_file(tmp_path / "bad.obj")
+    with pytest.raises(SceneError, match="not found"):
+        TriangleMesh.from_file(tmp_path / "none.obj")
+    m = _mesh_parts()
+    m.export(tmp_path / "ok.stl")
+    ob = TriangleMesh.from_file(tmp_path / "ok.stl", n_samples=5000)
+    assert ob.watertight and abs(ob.exact_distance(np.array([[0.5, 0.2, 0.1]]))[0] + 0.4) < 0.05
+
+
+# --- point cloud -----------------------------------------------------------------------------
+def test_cloud_brute_force_default_radius_and_gradcheck(tmp_path):
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-1, 1, (500, 3))
+    pc = PointCloud(p)
+    nn = np.sort(np.linalg.norm(p[:, None] - p[None], axis=-1), axis=1)[:, 1]
+    assert pc.radius == pytest.approx(0.5 * np.median(nn))
+    x = rng.uniform(-1.5, 1.5, (300, 3))
+    want = np.linalg.norm(x[:, None] - p[None], axis=-1).min(1) - pc.radius
+    np.testing.assert_allclose(pc.exact_distance(x), want, atol=1e-12)
+    np.testing.assert_allclose(pc.distance(torch.tensor(x)).numpy(), want, atol=1e-12)
+    xt = torch.tensor(x[:20], requires_grad=True)
+    assert torch.autograd.gradcheck(pc.distance, (xt,), eps=1e-7, atol=1e-6)
+    s = pc.surface_samples(200, rng)
+    assert np.all(pc.exact_distance(s) <= 1e-12)
+    np.save(tmp_path / "c.npy", p[:, :2])
+    assert PointCloud.from_file(tmp_path / "c.npy", radius=0.1).dim == 2
+    trimesh.PointCloud(p).export(tmp_path / "c.ply")
+    np.testing.assert_allclose(PointCloud.from_file(tmp_path / "c.ply").points, p, atol=1e-6)
+    for bad in (np.zeros((5, 4)), np.array([[0.0, np.nan, 1.0]]), np.zeros((0, 3))):
+        with pytest.raises(SceneError):
+            PointCloud(bad)
+
+
+# --- scene ------------------------------------------------------------------------------------
+def test_scene_clearance_walls_units_and_combined_kinds():
+    occ = np.zeros((20, 20), dtype=bool)
+    occ[8:12, 8:12] = True
+    im = OccupancyImage(occ, [0, 0], [4, 2])
+    bx = Boxes([[0.5, 1.5]], [[0.4, 0.4]])
+    pc = PointCloud(np.array([[3.5, 0.5]]), radius=0.1)
+    sc = Scene(2, [0, 0], [4, 2], [im, bx, pc])
+    rng = np.random.default_rng(0)
+    x = rng.uniform([0, 0], [4, 2], (2000, 2))
+    u = sc.to_unit(x)
+    np.testing.assert_allclose(sc.from_unit(u), x, atol=1e-12)
+    ut = torch.tensor(u)
+    np.testing.assert_allclose(sc.to_unit(sc.from_unit(ut)).numpy(), u, atol=1e-12)
+    walls = np.minimum(x - [0, 0], [4, 2] - x).min(1)
+    obs = [ob.exact_distance(x) for ob in (im, bx, pc)]
+    want = np.minimum.reduce([walls, *obs]) / sc.scale
+    np.testing.assert_allclose(sc.exact_clearance(u), want, atol=1e-12)
+    np.testing.assert_allclose(sc.clearance(ut).numpy(), want, atol=1e-12)
+    # near a wall and far from obstacles the clearance is the wall distance
+    np.testing.assert_allclose(sc.exact_clearance(sc.to_unit(np.array([[2.0, 0.05]]))), 0.05 / 4)
+    assert sc.surface_samples(300, rng).shape[1] == 2
+    free = sc.sample_free(100, rng, margin=0.01)
+    assert np.all(sc.exact_clearance(free) > 0.01)
+
+
+def test_distance_speed_100k():
+    """Smoke-level speed guard (generous for a loaded CI machine)."""
+    import time
+
+    rng = np.random.default_rng(0)
+    b = Boxes(rng.uniform(-1, 1, (20, 3)), rng.uniform(0.1, 0.5, (20, 3)))
+    x = torch.tensor(rng.uniform(-1, 1, (100_000, 3)), dtype=torch.float32)
+    b.distance(x[:10])
+    t = time.perf_counter()
+    b.distance(x)
+    assert time.perf_counter() - t < 1.0
+
+
+def test_all_kinds_implement_the_protocol():
+    m = _mesh_parts()
+    obs = [
+        Boxes([[0, 0]], [[1, 1]]),
+        OccupancyImage(np.eye(4, dtype=bool), [0, 0], [1, 1]),
+        TriangleMesh(m.vertices, m.faces, n_samples=1000),
+        PointCloud(np.zeros((3, 3)) + np.arange(3)[:, None]),
+    ]
+    rng = np.random.default_rng(0)
+    for ob in obs:
+        assert isinstance(ob, Obstacle)
+        x = rng.uniform(-1, 1, (7, ob.dim))
+        assert ob.distance(torch.tensor(x)).shape == (7,) and ob.exact_distance(x).dtype == np.float64
+        assert ob.surface_samples(5, rng).shape == (5, ob.dim)
+        lo, hi = ob.bounds()
+        assert lo.shape == hi.shape == (ob.dim,) and np.all(lo <= hi)
