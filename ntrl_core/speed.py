@@ -27,7 +27,7 @@ class SpeedConfig:
     #: subtracted from the clearance before the clip (arms use 0.01)
     safety_margin: float = 0.0
 
-    def resolved(self, kind: str) -> "SpeedConfig":
+    def resolved(self, kind: str) -> SpeedConfig:
         d_min, d_max = DEFAULT_MARGINS.get(kind, DEFAULT_MARGINS["generic"])
         return SpeedConfig(
             d_min=self.d_min if self.d_min is not None else d_min,
