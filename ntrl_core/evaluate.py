@@ -31,16 +31,23 @@ def field_on_grid(model: TimeField, robot: Robot, goal: np.ndarray, n: int, ctx=
 def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarray, n: int,
               ctx=None) -> dict[str, float]:
     """Mean absolute and relative error of T against fast marching over the reachable free cells,
-    averaged over ``goals`` (G, dof); unit time. rel = mean|T - T_fmm| / mean(T_fmm)."""
-    abs_errs, rel_errs = [], []
+    averaged over ``goals`` (G, dof); unit time. rel = mean|T - T_fmm| / mean(T_fmm).
+
+    ``abs_error``/``rel_error`` use impassable obstacles (the geodesics a planner needs);
+    ``*_same_pde`` let fast marching cross obstacles at the slow speed training sees there,
+    which isolates the solver's error from the tunnelling the speed model itself allows.
+    """
+    errs: dict[str, list[float]] = {k: [] for k in ("abs_error", "rel_error", "abs_error_same_pde",
+                                                     "rel_error_same_pde")}
     for goal in np.atleast_2d(goals):
-        ref = fmm_travel_time(robot, speed, goal, n).T
-        ok = np.isfinite(ref)
         t = field_on_grid(model, robot, goal, n, ctx)
-        err = np.abs(t[ok] - ref[ok])
-        abs_errs.append(float(err.mean()))
-        rel_errs.append(float(err.mean() / max(ref[ok].mean(), 1e-12)))
-    return {"abs_error": float(np.mean(abs_errs)), "rel_error": float(np.mean(rel_errs))}
+        for suffix, through in (("", False), ("_same_pde", True)):
+            ref = fmm_travel_time(robot, speed, goal, n, through_obstacles=through).T
+            ok = np.isfinite(ref)
+            err = np.abs(t[ok] - ref[ok])
+            errs["abs_error" + suffix].append(float(err.mean()))
+            errs["rel_error" + suffix].append(float(err.mean() / max(ref[ok].mean(), 1e-12)))
+    return {k: float(np.mean(v)) for k, v in errs.items()}
 
 
 def default_eval_goals(robot: Robot, count: int = 3, seed: int = 7) -> np.ndarray:

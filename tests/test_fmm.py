@@ -195,3 +195,26 @@ def test_fmm_planner_start_next_to_obstacle() -> None:
     start = scene.to_unit(np.array([0.5, 0.705]))  # 0.005 from the disc, under a cell (1/64)
     r = planner.plan(start, scene.to_unit(np.array([0.1, 0.1])))
     assert r.success, r.error
+
+
+def test_fmm_through_obstacles_crosses_walls_at_the_slow_speed_and_stays_nan_inside() -> None:
+    from ntrl_core.scene.boxes import Boxes
+
+    # a wall across the whole scene: impassable for the planner's truth, slow for the PDE's
+    wall = Boxes(np.array([[0.5, 0.5]]), np.array([[0.02, 1.2]]))
+    scene = Scene(2, [0.0, 0.0], [1.0, 1.0], [wall])
+    robot = PointRobot(scene)
+    speed = SpeedField(robot, SpeedConfig(reshape_a=1.025), "maze")
+    goal = scene.to_unit(np.array([0.3, 0.2]))
+    masked = fmm_travel_time(robot, speed, goal, 100).T
+    through = fmm_travel_time(robot, speed, goal, 100, through_obstacles=True).T
+    behind = np.zeros_like(masked, dtype=bool)
+    behind[60:] = True
+    assert np.all(np.isinf(masked[behind]))
+    assert np.all(np.isfinite(through[behind]))
+    # crossing the 0.02 wall at S* = 0.012 costs at least its thickness / 0.012
+    assert np.nanmin(through[behind]) > 0.02 / 0.012
+    inside = ~(robot.exact_clearance(grid_points(grid_centres(robot, 100))) > 0).reshape(masked.shape)
+    assert np.isnan(through[inside]).all() and np.isnan(masked[inside]).all()
+    front = np.isfinite(masked)
+    assert np.allclose(through[front], masked[front], rtol=0.02)

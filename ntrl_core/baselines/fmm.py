@@ -117,8 +117,13 @@ def fmm_travel_time(
     n: int,
     order: int = 2,
     seed_cells: float = 4.0,
+    through_obstacles: bool = False,
 ) -> FMMField:
     """Solve |grad T| = 1 / S* from goal_u on an n^dim grid of the unit bounds.
+
+    through_obstacles=False: obstacles are impassable (the planner's truth). True: obstacle
+    cells keep the slow speed S*(d <= d_min) that training sees there, i.e. the same PDE the
+    network is trained on; T is still reported NaN inside obstacles.
 
     robot_or_scene supplies the grid bounds; clearance and speed come from ``speed.robot``
     (exact clearance, so robot radius and safety margins are included). goal_u: (dim,) unit
@@ -151,11 +156,11 @@ def fmm_travel_time(
     r_const = (g_clear - c.d_max - c.safety_margin) / max(robot.lipschitz, 1e-12)
     r = max(r_min, min(seed_cells * float(dx.max()), r_const))
     dist_goal = np.linalg.norm(pts - goal, axis=1).reshape(shape)
-    phi = np.ma.MaskedArray(dist_goal - r, mask=blocked)
+    phi = np.ma.MaskedArray(dist_goal - r, mask=blocked & (not through_obstacles))
     inside = (dist_goal < r) & ~blocked
     if not inside.any():
         raise ValueError("goal is too close to an obstacle for this grid: its cells are all blocked")
-    speed_grid = np.where(blocked, 1.0, S)
+    speed_grid = S if through_obstacles else np.where(blocked, 1.0, S)
     T = skfmm.travel_time(phi, speed_grid, dx=dx, order=order)
     reached = ~np.ma.getmaskarray(T)
     T = np.where(reached, np.ma.getdata(T), np.inf).astype(np.float64) + r / S_goal
