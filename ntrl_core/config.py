@@ -23,7 +23,11 @@ class TrainConfig:
     epochs: int = 500
     batch_size: int = 2000
     steps_per_epoch: int = 5
-    lr: float = 5e-4
+    lr: float = 4e-3
+    #: "cosine": decay to lr * lr_final_ratio over the epochs (settles the oscillation a high lr
+    #: brings late in training); "constant": the demo's fixed rate
+    lr_schedule: str = "cosine"
+    lr_final_ratio: float = 0.05
     weight_decay: float = 0.1
     #: divide each step's loss by the previous epoch's mean loss (the demo)
     normalise_loss: bool = True

@@ -47,6 +47,8 @@ def train(
     torch.manual_seed(tc.seed)
     model = (model or TimeField(robot.dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    if tc.lr_schedule not in ("cosine", "constant"):
+        raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {tc.lr_schedule!r}")
     data = samples.to(device)
     n = data.qs.shape[0]
     lower = torch.as_tensor(robot.lower, dtype=torch.float32, device=device)
@@ -68,6 +70,11 @@ def train(
     try:
         for epoch in bar:
             model.train()
+            if tc.lr_schedule == "cosine":
+                frac = (epoch - 1) / max(tc.epochs - 1, 1)
+                scale = tc.lr_final_ratio + (1 - tc.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
+                for group in opt.param_groups:
+                    group["lr"] = tc.lr * scale
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
                 idx = torch.randint(n, (tc.batch_size,), generator=gen).to(device)

@@ -170,4 +170,4 @@ def test_config_rejects_unknown_keys(tmp_path):
         RunConfig.from_yaml(p)
     p.write_text("model: {width: 64}\n")
     assert RunConfig.from_yaml(p).model.width == 64
-    assert np.isclose(RunConfig.from_yaml(p).train.lr, 5e-4)
+    assert np.isclose(RunConfig.from_yaml(p).train.lr, 4e-3)
