@@ -87,6 +87,8 @@ def cmd_train(args) -> int:
         cfg.train.seed = cfg.samples.seed = cfg.model.seed = args.seed
     if args.eval_every is not None:
         cfg.train.eval_every = args.eval_every
+    if args.compile:
+        cfg.train.compile = True
     if cfg.train.device.startswith("cuda"):
         import torch
 
@@ -219,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--device", help="cpu or cuda")
     t.add_argument("--seed", type=int)
     t.add_argument("--eval-every", type=int, help="log the error against fast marching every N epochs")
+    t.add_argument("--compile", action="store_true", help="torch.compile the training step (long runs)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(fn=cmd_train)
 

@@ -37,6 +37,9 @@ class TrainConfig:
     rollback_keep: int = 5
     device: str = "cpu"
     threads: int | None = None  # None: all cores
+    #: torch.compile the loss (1.5x per step on a 2-core CPU at width 128, ~30 s to compile:
+    #: worth it for runs of more than a few hundred steps)
+    compile: bool = False
     seed: int = 0
     #: log the error against fast marching every N epochs (0 = never; costs one grid solve)
     eval_every: int = 0

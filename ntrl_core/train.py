@@ -8,7 +8,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -26,18 +26,25 @@ def configure_threads(threads: int | None) -> None:
     torch.set_num_threads(n)
 
 
+def _as_list(x) -> list:
+    return list(x) if isinstance(x, (list, tuple)) else [x]
+
+
 def train(
-    robot: Robot,
-    samples: Batch,
+    robot: Robot | Sequence[Robot],
+    samples: Batch | Sequence[Batch],
     cfg: RunConfig,
     out_dir: str | Path | None = None,
     evaluator: Callable[[TimeField], dict] | None = None,
-    cloud: torch.Tensor | None = None,
+    cloud: torch.Tensor | Sequence[torch.Tensor] | None = None,
     progress: bool = True,
     model: TimeField | None = None,
 ) -> tuple[TimeField, list[dict]]:
-    """Train a time field for ``robot`` on ``samples``; returns (model, per-epoch log records).
+    """Train a time field; returns (model, per-epoch log records).
 
+    One scene: ``robot``, ``samples`` (and its obstacle ``cloud`` (N, dof) for a point-cloud
+    model). Several scenes (the generalising model): equal-length lists of each; every step
+    splits the batch evenly among the scenes, each conditioned on its own cloud.
     With out_dir: writes checkpoint.pt (best-so-far by evaluation, else the last epoch) and
     log.jsonl as it goes. ``evaluator(model)`` -> {"rel_error": ...} runs every eval_every epochs.
     """
@@ -45,16 +52,27 @@ def train(
     configure_threads(tc.threads)
     device = torch.device(tc.device)
     torch.manual_seed(tc.seed)
-    model = (model or TimeField(robot.dof, cfg.model)).to(device)
+    robots, datas = _as_list(robot), [s.to(device) for s in _as_list(samples)]
+    clouds = _as_list(cloud) if cloud is not None else [None] * len(robots)
+    if not (len(robots) == len(datas) == len(clouds)) or not robots:
+        raise ValueError("train: robots, samples and clouds must be lists of the same, non-zero length")
+    if len(robots) > 1 and not cfg.model.point_cloud:
+        raise ValueError("training on several scenes needs a point-cloud model (model.point_cloud: true)")
+    model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     if tc.lr_schedule not in ("cosine", "constant"):
         raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {tc.lr_schedule!r}")
-    data = samples.to(device)
-    n = data.qs.shape[0]
-    lower = torch.as_tensor(robot.lower, dtype=torch.float32, device=device)
-    upper = torch.as_tensor(robot.upper, dtype=torch.float32, device=device)
-    cloud_t = cloud.to(device) if cloud is not None else None
+    bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
+               torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]
+    clouds = [c.to(device) if c is not None else None for c in clouds]
+    per_scene = max(1, tc.batch_size // len(robots))
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
+
+    def loss_fn(batch: Batch, lower, upper, ctx):
+        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx)
+
+    # possible because grad_q T comes from forward tangents: no double backward in the graph
+    step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
 
     out = Path(out_dir) if out_dir else None
     log_f = None
@@ -77,10 +95,15 @@ def train(
                     group["lr"] = tc.lr * scale
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
-                idx = torch.randint(n, (tc.batch_size,), generator=gen).to(device)
-                batch = Batch(data.qs[idx], data.qg[idx], data.ss[idx], data.sg[idx], data.ns[idx], data.ng[idx])
-                ctx = model.encode_cloud(cloud_t) if cloud_t is not None else None
-                loss, parts = ntrl_loss(model, batch, cfg.loss, lower, upper, ctx)
+                loss, parts = 0.0, {}
+                for data, (lower, upper), cl in zip(datas, bounds, clouds):
+                    idx = torch.randint(data.qs.shape[0], (per_scene,), generator=gen).to(device)
+                    batch = Batch(data.qs[idx], data.qg[idx], data.ss[idx], data.sg[idx], data.ns[idx], data.ng[idx])
+                    ctx = model.encode_cloud(cl) if cl is not None else None
+                    s_loss, s_parts = step_loss(batch, lower, upper, ctx)
+                    loss = loss + s_loss / len(datas)
+                    for k, v in s_parts.items():
+                        parts[k] = parts.get(k, 0.0) + v / len(datas)
                 scaled = loss / prev_loss if (tc.normalise_loss and prev_loss) else loss
                 opt.zero_grad(set_to_none=True)
                 scaled.backward()

@@ -171,3 +171,31 @@ def test_config_rejects_unknown_keys(tmp_path):
     p.write_text("model: {width: 64}\n")
     assert RunConfig.from_yaml(p).model.width == 64
     assert np.isclose(RunConfig.from_yaml(p).train.lr, 4e-3)
+
+
+def test_point_cloud_model_trains_on_several_scenes_at_once(tmp_path):
+    """The generalising model: one network, two scenes, each step conditioned on each cloud."""
+    from ntrl_core.scene.boxes import Boxes
+
+    rng = np.random.default_rng(0)
+    robots, samples, clouds = [], [], []
+    for cx in (0.3, 0.7):
+        scene = Scene(2, [0, 0], [1, 1], [Boxes(np.array([[cx, 0.5]]), np.array([[0.1, 0.4]]))])
+        robot = PointRobot(scene)
+        speed = SpeedField(robot, SpeedConfig(), "generic")
+        robots.append(robot)
+        samples.append(make_samples(robot, speed, SampleConfig(n_pairs=2000, cache_dir=str(tmp_path))))
+        clouds.append(torch.as_tensor(scene.surface_samples(256, rng), dtype=torch.float32))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=16, width=32, blocks=1, latent=64, point_cloud=True, tokens=8, token_dim=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 12, 256, 4
+    model, records = train(robots, samples, cfg, progress=False, cloud=clouds)
+    assert records[-1]["loss"] < records[0]["loss"]
+    # the field now depends on which scene's cloud conditions it
+    q = torch.tensor([[0.2, -0.1]])
+    with torch.no_grad():
+        t = [float(model(q, -q, model.encode_cloud(c))) for c in clouds]
+    assert abs(t[0] - t[1]) > 1e-4
+    with pytest.raises(ValueError, match="point-cloud model"):
+        cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+        train(robots, samples, cfg, progress=False)

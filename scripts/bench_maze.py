@@ -1,0 +1,113 @@
+"""Benchmark 1: the paper's maze table redone. Each variant trains from the same samples with
+the same budget, then its T is compared with fast marching on a grid (3 fixed goals).
+
+Variants: ours, the four ablations (-L_E, -L_TD, -L_N, -L_C), the metric alternatives (IQE, PQE,
+MRN, Deep Norm, Euclidean) with everything else ours, and NTFields / P-NTFields as configurations
+(factorised T = |q_s - q_g| / tau, Eikonal loss only; P-NTF adds the viscosity term).
+
+    python scripts/bench_maze.py config/scenes/maze_a.yaml --epochs 100 --json out.json [--variants ours ntf ...]
+    python scripts/bench_maze.py --merge a.json b.json ...     # one table from several partial runs
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from ntrl_core.config import RunConfig, defaults_for_kind  # noqa: E402
+from ntrl_core.evaluate import default_eval_goals, fmm_error  # noqa: E402
+from ntrl_core.robot import PointRobot  # noqa: E402
+from ntrl_core.samples import make_samples  # noqa: E402
+from ntrl_core.scene.io import load_scene  # noqa: E402
+from ntrl_core.speed import SpeedField  # noqa: E402
+from ntrl_core.train import train  # noqa: E402
+
+OFF = {"td": False, "normal": False, "causality": False}
+VARIANTS: dict[str, dict] = {
+    "ours": {},
+    "-L_E": {"loss": {"eikonal": False}},
+    "-L_TD": {"loss": {"td": False}},
+    "-L_N": {"loss": {"normal": False}},
+    "-L_C": {"loss": {"causality": False}},
+    "IQE": {"model": {"metric": "iqe"}},
+    "PQE": {"model": {"metric": "pqe"}},
+    "MRN": {"model": {"metric": "mrn"}},
+    "DN": {"model": {"metric": "deepnorm"}},
+    "Euclidean": {"model": {"metric": "euclidean"}},
+    "NTF": {"model": {"kind": "ntf"}, "loss": OFF},
+    "P-NTF": {"model": {"kind": "ntf"}, "loss": {**OFF, "viscosity": 1e-3}},
+}
+
+
+def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int) -> dict:
+    scene = load_scene(scene_path)
+    robot = PointRobot(scene)
+    base = defaults_for_kind(scene.kind, robot.dof)
+    base.train.epochs = epochs
+    base.train.seed = base.samples.seed = base.model.seed = seed
+    cfg = RunConfig.from_dict(VARIANTS[name], base)
+    speed = SpeedField(robot, cfg.speed, scene.kind)
+    samples = make_samples(robot, speed, cfg.samples)
+    t0 = time.perf_counter()
+    model, records = train(robot, samples, cfg, progress=False)
+    t_train = time.perf_counter() - t0
+    goals = default_eval_goals(robot)
+    err = fmm_error(model, robot, speed, goals, grid)
+    return {"scene": scene.name, "variant": name, "epochs": len(records), "train_time_s": t_train,
+            "abs_error_scene_units": err["abs_error"] * scene.scale, **err}
+
+
+def table(rows: list[dict]) -> str:
+    scenes = sorted({r["scene"] for r in rows})
+    names = [v for v in VARIANTS if any(r["variant"] == v for r in rows)]
+    cell = {(r["scene"], r["variant"]): r for r in rows}
+    out = ["| maze | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for s in scenes:
+        vals = []
+        for v in names:
+            r = cell.get((s, v))
+            vals.append(f"{r['abs_error_scene_units']:.2f} ({r['rel_error']:.1%})" if r else "-")
+        out.append(f"| {s} | " + " | ".join(vals) + " |")
+    return "\n".join(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scenes", nargs="*")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument("--grid", type=int, default=128)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--json")
+    ap.add_argument("--merge", nargs="+", help="merge JSON outputs of earlier runs into one table")
+    a = ap.parse_args()
+    if a.merge:
+        rows = [r for f in a.merge for r in json.loads(Path(f).read_text())["rows"]]
+        print(table(rows))
+        return 0
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    meta = {"date": time.strftime("%Y-%m-%d"), "machine": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(), "torch": torch.__version__, "command": " ".join(sys.argv)}
+    rows = []
+    for s in a.scenes:
+        for v in a.variants:
+            r = run_variant(s, v, a.epochs, a.grid, a.seed)
+            rows.append(r)
+            print(f"{r['scene']:8s} {v:10s} abs {r['abs_error_scene_units']:.3f}  rel {r['rel_error']:.2%}  "
+                  f"(same PDE {r['rel_error_same_pde']:.2%})  train {r['train_time_s']:.0f} s", flush=True)
+            if a.json:
+                Path(a.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
