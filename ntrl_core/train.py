@@ -89,7 +89,11 @@ def train(
         for epoch in bar:
             model.train()
             if tc.lr_schedule == "cosine":
+                # progress through the run: by epochs, or by the time budget if that ends it first
                 frac = (epoch - 1) / max(tc.epochs - 1, 1)
+                if tc.time_budget_s:
+                    frac = max(frac, (time.perf_counter() - t0) / tc.time_budget_s)
+                frac = min(frac, 1.0)
                 scale = tc.lr_final_ratio + (1 - tc.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
                 for group in opt.param_groups:
                     group["lr"] = tc.lr * scale

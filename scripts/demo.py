@@ -36,7 +36,8 @@ def problems(run: Run, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--retrain", action="store_true", help="train the fields instead of using pretrained/")
-    ap.add_argument("--problems", type=int, default=20)
+    ap.add_argument("--problems", type=int, default=10)
+    ap.add_argument("--time-limit", type=float, default=2.0, help="seconds per plan")
     ap.add_argument("--out", default="out/demo")
     args = ap.parse_args()
     out = ROOT / args.out
@@ -66,7 +67,7 @@ def main() -> int:
         for pl in PLANNERS:
             planner = run.planner(pl)
             t0 = time.perf_counter()
-            res = [planner.plan(a, b, 10.0) for a, b in zip(starts, goals)]
+            res = [planner.plan(a, b, args.time_limit) for a, b in zip(starts, goals)]
             wall = time.perf_counter() - t0
             sm = summarise(res)
             rows.append((name, pl, sm["success_rate"], sm["median_time_s"], sm["mean_length"] * run.scene.scale,
