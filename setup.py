@@ -51,6 +51,8 @@ setup(
     entry_points={
         "console_scripts": [
             "ntrl = ntrl_core.cli:main",
+            "planner = ntrl_ros.planner_node:main",
+            "trainer = ntrl_ros.trainer_node:main",
         ],
     },
 )

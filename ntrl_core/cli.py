@@ -208,6 +208,37 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    # ntrl_ros (rosbags, mcap) is optional: imported only by this command
+    try:
+        from ntrl_ros.planning import PlanServiceConfig
+        from ntrl_ros.replay import ReplayError, replay
+        from ntrl_ros.trainer import TrainerConfig, load_node_params
+    except ImportError as e:
+        raise UsageError(f"replay needs the ros extras (pip install rosbags mcap mcap-ros2-support): {e}") from None
+    if args.planner not in PLANNERS:
+        raise UsageError(f"unknown planner {args.planner!r}; choose from {', '.join(PLANNERS)}")
+    tc = None
+    if args.trainer_config:
+        try:
+            params = load_node_params(args.trainer_config, "ntrl_trainer")
+            tc = TrainerConfig.from_params({**params, "out_dir": str(Path(args.out) / "runs")})
+        except (OSError, ValueError, TypeError, yaml.YAMLError) as e:
+            raise UsageError(f"trainer config {args.trainer_config}: {e}") from None
+    if args.epochs is not None:
+        tc = tc or TrainerConfig(out_dir=str(Path(args.out) / "runs"))
+        tc.epochs = args.epochs
+    sc = PlanServiceConfig(default_planner=args.planner, default_planning_time=args.planning_time)
+    try:
+        s = replay(args.bag, args.out, checkpoint=args.checkpoint, trainer_config=tc, service_config=sc,
+                   wait_training=not args.no_wait)
+    except ReplayError as e:
+        raise UsageError(str(e)) from None
+    print(json.dumps({k: s[k] for k in ("requests", "successes", "success_rate", "latency_s", "failures",
+                                        "revalidation_failures", "trainings")}))
+    return 0
+
+
 # --- parser -------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ntrl", description="NTRL time fields for robot motion planning")
@@ -258,6 +289,17 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True)
     pl.add_argument("--grid", type=int, default=200)
     pl.set_defaults(fn=cmd_plot)
+
+    r = sub.add_parser("replay", help="replay a bag's clouds and plan requests through trainer and planner")
+    r.add_argument("bag", help="rosbag2 directory (MCAP) with /ntrl/cloud and /ntrl/plan_events")
+    r.add_argument("--checkpoint", help="plan with this run directory instead of training on the clouds")
+    r.add_argument("--out", required=True, help="directory to write (bag/ and summary.json)")
+    r.add_argument("--planner", default="fallback", help="planner for requests that name none")
+    r.add_argument("--planning-time", type=float, default=5.0, help="seconds for requests that say 0")
+    r.add_argument("--trainer-config", help="trainer parameters YAML (config/trainer.yaml layout)")
+    r.add_argument("--epochs", type=int, help="epochs per training (overrides the trainer config)")
+    r.add_argument("--no-wait", action="store_true", help="do not wait for a training before answering")
+    r.set_defaults(fn=cmd_replay)
     return p
 
 

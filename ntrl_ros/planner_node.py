@@ -3,27 +3,44 @@
 Needs a sourced ROS 2 Jazzy workspace with ntrl_msgs built; nothing else in ntrl imports this
 module, so the package stays importable without ROS. Parameters (``ntrl_planner: ros__parameters:``):
 run_dir (required), default_planner, default_planning_time, max_velocity (double[] or one value),
-max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold.
-Service ``plan_path`` (ntrl_msgs/srv/PlanPath); publishes ``plan_events`` (ntrl_msgs/msg/PlanEvent);
-subscribes ``obstacles`` (sensor_msgs/msg/PointCloud2) into a CloudAccumulator.
+max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, watch_run_s (seconds
+between checks whether run_dir, e.g. the trainer's ``latest`` link, points to a new run; 0 = never),
+bag_dir ('' = no bag), bag_split_s (documented in config/planner.yaml).
+Service ``plan_path`` (ntrl_msgs/srv/PlanPath); publishes ``plan_events`` (ntrl_msgs/msg/PlanEvent)
+and ``path`` (nav_msgs/msg/Path of each successful trajectory, for RViz); subscribes ``obstacles``
+(sensor_msgs/msg/PointCloud2) into a CloudAccumulator. Events and paths go to a RunBag too.
+Without rclpy ``main()`` prints one line and exits 1; the module itself imports without ROS.
 """
 from __future__ import annotations
 
+import os
+import sys
 import time
+from pathlib import Path
 
-import rclpy
-from rclpy.node import Node
+try:  # guarded: the package must import (and main() explain itself) without ROS
+    import rclpy
+    from rclpy.node import Node
+except ImportError:  # pragma: no cover - exercised on machines without ROS
+    rclpy = None
+    Node = object
 
+from .bag import EVENTS, PATH, RunBag, stamp_ns, trajectory_to_path
 from .conversions import CloudAccumulator, pointcloud2_to_xyz
 from .interfaces import MsgFactory
-from .planning import PlanService, PlanServiceConfig
+from .planning import ErrorCode, PlanService, PlanServiceConfig
+
+EXE = "planner"  # the console script: ros2 run ntrl_ros planner
+NODE = "ntrl_planner"
 
 
 class PlannerNode(Node):
     def __init__(self) -> None:
-        super().__init__("ntrl_planner")
+        super().__init__(NODE)
+        from nav_msgs.msg import Path as PathMsg
         from ntrl_msgs.msg import PlanEvent
         from ntrl_msgs.srv import PlanPath
+        from rclpy.serialization import serialize_message
         from sensor_msgs.msg import PointCloud2
 
         from ntrl_core.run import Run
@@ -31,6 +48,7 @@ class PlannerNode(Node):
         p = {
             "run_dir": "", "default_planner": "fallback", "default_planning_time": 5.0, "max_velocity": [0.5],
             "max_acceleration": 0.0, "frame_id": "world", "voxel": 0.02, "change_threshold": 0.05,
+            "watch_run_s": 2.0, "bag_dir": "", "bag_split_s": 5.0,
         }
         for k, v in p.items():
             self.declare_parameter(k, v)
@@ -40,28 +58,75 @@ class PlannerNode(Node):
                                 default_planning_time=float(g["default_planning_time"]),
                                 max_velocity=vel[0] if len(vel) == 1 else tuple(vel),
                                 max_acceleration=float(g["max_acceleration"]) or None, frame_id=g["frame_id"])
-        run = None
-        if g["run_dir"]:
-            try:
-                run = Run.load(g["run_dir"])
-            except Exception as e:  # noqa: BLE001 - serve NO_MODEL rather than die
-                self.get_logger().error(f"cannot load run {g['run_dir']}: {e}")
+        self._Run = Run
+        self._serialize = serialize_message
+        self.run_dir = str(g["run_dir"])
+        self._loaded = ""  # resolved path of the run being served
+        self.factory = MsgFactory("rclpy")
+        self.service = PlanService(None, config=cfg, factory=self.factory)
+        if self.run_dir:
+            self._check_run()
+            if not self._loaded:
+                self.get_logger().warning(f"no run at {self.run_dir} yet: NO_MODEL until one appears")
         else:
             self.get_logger().warning("no run_dir parameter: every request will get NO_MODEL")
-        self.factory = MsgFactory("rclpy")
-        self.service = PlanService(run, config=cfg, factory=self.factory)
+        self.bag = None
+        if g["bag_dir"]:
+            path = Path(g["bag_dir"]) / time.strftime(f"{NODE}_%Y%m%d_%H%M%S")
+            self.bag = RunBag(path, split_s=float(g["bag_split_s"]))
+            self.bag.write_parameters(g)
+            self.get_logger().info(f"logging to bag {path}")
         self.cloud = CloudAccumulator(float(g["voxel"]), float(g["change_threshold"]))
         self.events = self.create_publisher(PlanEvent, "plan_events", 10)
+        self.paths = self.create_publisher(PathMsg, "path", 10)
         self.create_service(PlanPath, "plan_path", self._on_plan)
         self.create_subscription(PointCloud2, "obstacles", self._on_cloud, 1)
+        if self.run_dir and float(g["watch_run_s"]) > 0:
+            self.create_timer(float(g["watch_run_s"]), self._check_run)
+        if self.bag is not None:
+            self.create_timer(1.0, lambda: self._log(self.bag.poll))
+
+    def _check_run(self) -> None:
+        """(Re)load run_dir when it resolves to a different run (the trainer re-points ``latest``)."""
+        target = os.path.realpath(self.run_dir)
+        if target == self._loaded or not os.path.isfile(os.path.join(target, "run.json")):
+            return
+        try:
+            run = self._Run.load(target)
+        except Exception as e:  # noqa: BLE001 - serve the old run (or NO_MODEL) rather than die
+            self.get_logger().error(f"cannot load run {target}: {e}")
+            self._loaded = target  # do not retry a broken run every tick
+            return
+        self.service.set_source(run)
+        self._loaded = target
+        self.get_logger().info(f"serving run {target}")
+
+    def _log(self, fn) -> None:
+        try:
+            fn()
+        except Exception as e:  # noqa: BLE001 - a full disk must not stop the service
+            self.get_logger().warning(f"bag write failed: {e}")
 
     def _on_plan(self, request, response):
         stamp = time.time()
         response = self.service.handle(request, response)
+        ok = response.error_code == ErrorCode.SUCCESS
+        (self.get_logger().info if ok else self.get_logger().warning)(
+            f"plan {response.planner or request.planner or '-'}: code {response.error_code} in "
+            f"{self.service.last_latency * 1e3:.1f} ms: {response.message}")
         try:
-            self.events.publish(self.service.event(request, response, stamp, self.service.last_latency))
+            ev = self.service.event(request, response, stamp, self.service.last_latency)
+            self.events.publish(ev)
+            t = stamp_ns(ev.stamp)
+            if self.bag is not None:
+                self._log(lambda: self.bag.write(EVENTS, self._serialize(ev), t))
+            if ok:
+                path = trajectory_to_path(response.trajectory, self.factory, self.service.config.frame_id)
+                self.paths.publish(path)
+                if self.bag is not None:
+                    self._log(lambda: self.bag.write(PATH, self._serialize(path), t))
         except Exception as e:  # noqa: BLE001 - logging must not break the service
-            self.get_logger().warning(f"cannot publish PlanEvent: {e}")
+            self.get_logger().warning(f"cannot publish PlanEvent/Path: {e}")
         return response
 
     def _on_cloud(self, msg) -> None:
@@ -73,7 +138,16 @@ class PlannerNode(Node):
             self.get_logger().warning(f"bad obstacle cloud: {e}")
 
 
+    def destroy_node(self) -> None:
+        if self.bag is not None:
+            self._log(self.bag.close)
+        super().destroy_node()
+
+
 def main(args: list[str] | None = None) -> None:
+    if rclpy is None:
+        print(f"ntrl_ros {EXE}: rclpy is not available; source a ROS 2 Jazzy workspace", file=sys.stderr)
+        sys.exit(1)
     rclpy.init(args=args)
     node = PlannerNode()
     try:

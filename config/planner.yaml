@@ -1,0 +1,26 @@
+# Parameters of the ntrl planner node (ros2 run ntrl_ros planner --ros-args --params-file config/planner.yaml).
+# Units: metres and seconds in the planning frame. Launch: launch/ntrl.launch.py.
+ntrl_planner:
+  ros__parameters:
+    # Run directory to plan with (an `ntrl train` output, or the trainer's out_dir/latest);
+    # '' = no model: every request gets NO_MODEL.
+    run_dir: ntrl_runs/latest
+    # Seconds between checks whether run_dir resolves to a new run (reloaded then); 0 = load once.
+    watch_run_s: 2.0
+    # Planner for requests that name none: mppi, gradient, fallback (MPPI, then RRT-Connect), rrtconnect, prm, fmm.
+    default_planner: fallback
+    # Seconds a request may plan when it says 0.
+    default_planning_time: 5.0
+    # Joint velocity limits (m/s): one value for every joint, or one per joint (x, y, z).
+    max_velocity: [0.5]
+    # Joint acceleration limit (m/s^2) for trapezoidal timing; 0 = constant velocity segments.
+    max_acceleration: 0.0
+    # frame_id of the returned trajectory and path.
+    frame_id: world
+    # Voxel edge (m) and change threshold of the obstacles subscription's accumulator.
+    voxel: 0.02
+    change_threshold: 0.05
+    # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
+    bag_dir: ''
+    # Seconds per bag file: a killed node loses at most the open file.
+    bag_split_s: 5.0
