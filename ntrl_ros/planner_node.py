@@ -6,7 +6,7 @@ run_dir (required), default_planner, default_planning_time, max_velocity (double
 max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, watch_run_s (seconds
 between checks whether run_dir, e.g. the trainer's ``latest`` link, points to a new run; 0 = never),
 bag_dir ('' = no bag), bag_split_s (documented in config/planner.yaml).
-Service ``plan_path`` (ntrl_msgs/srv/PlanPath); publishes ``plan_events`` (ntrl_msgs/msg/PlanEvent)
+Service ``~/plan`` (ntrl_msgs/srv/PlanPath); publishes ``~/plan_events``, ``~/path`` (ntrl_msgs/msg/PlanEvent)
 and ``path`` (nav_msgs/msg/Path of each successful trajectory, for RViz); subscribes ``obstacles``
 (sensor_msgs/msg/PointCloud2) into a CloudAccumulator. Events and paths go to a RunBag too.
 Without rclpy ``main()`` prints one line and exits 1; the module itself imports without ROS.
@@ -77,9 +77,9 @@ class PlannerNode(Node):
             self.bag.write_parameters(g)
             self.get_logger().info(f"logging to bag {path}")
         self.cloud = CloudAccumulator(float(g["voxel"]), float(g["change_threshold"]))
-        self.events = self.create_publisher(PlanEvent, "plan_events", 10)
-        self.paths = self.create_publisher(PathMsg, "path", 10)
-        self.create_service(PlanPath, "plan_path", self._on_plan)
+        self.events = self.create_publisher(PlanEvent, "~/plan_events", 10)
+        self.paths = self.create_publisher(PathMsg, "~/path", 10)
+        self.create_service(PlanPath, "~/plan", self._on_plan)
         self.create_subscription(PointCloud2, "obstacles", self._on_cloud, 1)
         if self.run_dir and float(g["watch_run_s"]) > 0:
             self.create_timer(float(g["watch_run_s"]), self._check_run)

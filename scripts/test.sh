@@ -9,5 +9,5 @@ fi
 . .venv/bin/activate
 # keep the sample cache inside the checkout so runs never touch the user's home in CI
 export NTRL_CACHE="${NTRL_CACHE:-$root/.ntrl_cache}"
-ruff check ntrl_core ntrl_ros tests scripts
+ruff check ntrl_core ntrl_ros tests scripts launch
 python -m pytest -q -p no:cacheprovider "$@" tests
