@@ -159,7 +159,7 @@ def test_fmm_planner_invalid_inputs() -> None:
     ok = scene.to_unit(np.array([0.1, 0.1]))
     for start, goal, msg in [
         (np.zeros(2), ok, "collision"),
-        (ok, np.array([0.7, 0.0]), "outside"),
+        (ok, np.array([0.7, 0.0]), "out of bounds"),
         (ok, np.zeros(3), "coordinates"),
         (np.array([np.nan, 0.0]), ok, "non-finite"),
     ]:

@@ -124,10 +124,10 @@ def test_invalid_inputs_are_errors(problem) -> None:
     in_wall = scene.to_unit(np.array([0.5, 0.2]))
     cases = [
         (in_wall, goal, "collision"),
-        (start, np.array([0.0, 0.7]), "outside"),
+        (start, np.array([0.0, 0.7]), "out of bounds"),
         (start, np.zeros(3), "coordinates"),
         (np.array([np.nan, 0.0]), goal, "non-finite"),
-        ("nonsense", goal, "bad input"),
+        ("nonsense", goal, "not numeric"),
     ]
     for s, g, msg in cases:
         r = p.plan(s, g)

@@ -248,8 +248,8 @@ def test_batched_matches_single() -> None:
 @pytest.mark.parametrize(
     "start, goal, msg",
     [
-        ([0.0, 0.0, 0.0], [0.3, 0.3], "start must have length 2"),
-        ([0.3, 0.3], [0.1], "goal must have length 2"),
+        ([0.0, 0.0, 0.0], [0.3, 0.3], "start must have 2 coordinates"),
+        ([0.3, 0.3], [0.1], "goal must have 2 coordinates"),
         ([np.nan, 0.3], [0.3, 0.3], "start has non-finite"),
         ([0.3, 0.3], [np.inf, 0.3], "goal has non-finite"),
         ([0.7, 0.3], [0.3, 0.3], "start is out of bounds"),

@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from ..planners.base import PlanResult
+from ..planners.common import check_point
 from ..robot import Robot
 from ..validate import path_length, validate_path
 
@@ -176,17 +177,6 @@ class OMPLPlanner:
         states = [[s[i] for i in range(self.dof)] for s in path.getStates()]
         return np.array(states, dtype=np.float64).reshape(-1, self.dof)
 
-    def _check_input(self, q: np.ndarray, what: str) -> str | None:
-        if q.shape != (self.dof,):
-            return f"{what} must have {self.dof} coordinates, got shape {q.shape}"
-        if not np.all(np.isfinite(q)):
-            return f"{what} has non-finite coordinates"
-        if np.any(q < self.robot.lower) or np.any(q > self.robot.upper):
-            return f"{what} {q.tolist()} is outside the bounds"
-        if not float(self.robot.exact_clearance(q[None])[0]) > self.min_clearance:
-            return f"{what} {q.tolist()} is in collision"
-        return None
-
     # --- planning -----------------------------------------------------------------------------
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = 30.0) -> PlanResult:
         """start, goal: (dof,) unit coordinates -> PlanResult(planner=self.algorithm).
@@ -196,15 +186,10 @@ class OMPLPlanner:
         t0 = time.perf_counter()
         time_limit = 30.0 if time_limit is None else float(time_limit)
         empty = np.zeros((0, self.dof))
-        try:
-            start = np.asarray(start, dtype=np.float64).reshape(-1)
-            goal = np.asarray(goal, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as e:
-            return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=f"bad input: {e}")
-        for q, what in ((start, "start"), (goal, "goal")):
-            err = self._check_input(q, what)
-            if err:
-                return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=err)
+        err_s, start = check_point(self.robot, start, "start", self.min_clearance)
+        err_g, goal = check_point(self.robot, goal, "goal", self.min_clearance)
+        if err_s or err_g:
+            return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=err_s or err_g)
 
         if self._roadmap:
             self.planner.clearQuery()  # keep the roadmap, forget the last start/goal

@@ -22,29 +22,30 @@ from .cost import CostToGo
 from .shortcut import ShortcutConfig, shortcut_path
 
 
+def check_point(robot: Robot, q, what: str, min_clearance: float = 0.0) -> tuple[str | None, np.ndarray]:
+    """Check one configuration (every planner's input check). -> (error or None, q (dof,) float64)."""
+    try:
+        a = np.asarray(q, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return f"{what} is not numeric", np.zeros(robot.dof)
+    if a.shape != (robot.dof,):
+        return f"{what} must have {robot.dof} coordinates, got {a.size}", a
+    if not np.all(np.isfinite(a)):
+        return f"{what} has non-finite coordinates", a
+    if np.any(a < robot.lower - 1e-9) or np.any(a > robot.upper + 1e-9):
+        return f"{what} is out of bounds", a
+    if not float(robot.exact_clearance(a[None])[0]) > min_clearance:
+        return f"{what} is in collision", a
+    return None, a
+
+
 def check_problem(robot: Robot, start: np.ndarray, goal: np.ndarray) -> tuple[str | None, np.ndarray, np.ndarray]:
     """Check one start/goal pair. Returns (error or None, start (dof,), goal (dof,)) as float64."""
-    out = []
-    for name, q in (("start", start), ("goal", goal)):
-        try:
-            a = np.asarray(q, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            return f"{name} is not numeric", np.zeros(robot.dof), np.zeros(robot.dof)
-        out.append(a)
-    s, g = out
-    for name, a in (("start", s), ("goal", g)):
-        if a.shape != (robot.dof,):
-            return f"{name} must have length {robot.dof}, got {a.size}", s, g
-        if not np.all(np.isfinite(a)):
-            return f"{name} has non-finite coordinates", s, g
-        if np.any(a < robot.lower - 1e-9) or np.any(a > robot.upper + 1e-9):
-            return f"{name} is out of bounds", s, g
-    c = robot.exact_clearance(np.stack([s, g]))
-    if c[0] <= 0:
-        return "start is in collision", s, g
-    if c[1] <= 0:
-        return "goal is in collision", s, g
-    return None, s, g
+    err_s, s = check_point(robot, start, "start")
+    if err_s and "not numeric" in err_s:
+        return err_s, s, np.zeros(robot.dof)
+    err_g, g = check_point(robot, goal, "goal")
+    return err_s or err_g, s, g
 
 
 def check_batch(robot: Robot, starts, goals) -> tuple[list[str | None], np.ndarray, np.ndarray]:
@@ -245,3 +246,56 @@ def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_g
     if to_goal is not None:
         r = torch.minimum(r, to_goal.clamp_min(1e-6))
     return r
+
+
+def plan_by_march(
+    name: str,
+    robot: Robot,
+    cost: CostToGo,
+    starts,
+    goals,
+    limit: float,
+    step: StepFn,
+    init_state: Callable[[np.ndarray, np.ndarray], tuple[dict[str, Tensor], bool]],
+    cfg: MarchConfig,
+    shortcut: ShortcutConfig | None,
+    rng: np.random.Generator | None = None,
+) -> list[PlanResult]:
+    """What both field planners do around ``march``: check the inputs, march the valid problems
+    together, then shortcut and certify each path. init_state(starts, goals) -> (state, goals_set).
+
+    planning_time_s of each result is the batch's time divided by P (amortised);
+    info["latency_s"] is the batch's wall time.
+    """
+    t0 = time.perf_counter()
+    errors, S, G = check_batch(robot, starts, goals)
+    ok = [p for p, e in enumerate(errors) if e is None]
+    results: list[PlanResult | None] = [None] * len(errors)
+    for p, e in enumerate(errors):
+        if e is not None:
+            results[p] = error_result(name, e, S[p], t0)
+    if ok:
+        try:
+            state, goals_set = init_state(S[ok], G[ok])
+            paths, reached, iters, _ = march(robot, cost, S[ok], G[ok], step, state, cfg, t0 + limit,
+                                             goals_set=goals_set)
+        except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
+            return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, name,
+                                    error=f"planner failed: {e}") for p, r in enumerate(results)]
+        march_time = time.perf_counter() - t0
+        for j, p in enumerate(ok):
+            info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors)}
+            if not reached[j]:
+                why = "time limit" if iters[j] < cfg.max_iters else "max iterations"
+                results[p] = PlanResult(False, paths[j], march_time / len(errors), name,
+                                        error=f"goal not reached ({why})", info=info)
+                continue
+            results[p] = finish_path(robot, paths[j], name, 0.0, shortcut, info, rng)
+    total = time.perf_counter() - t0
+    out = []
+    for r in results:
+        assert r is not None
+        r.info["latency_s"] = total if not r.info.get("input_error") else r.planning_time_s
+        r.planning_time_s = total / len(results)
+        out.append(r)
+    return out

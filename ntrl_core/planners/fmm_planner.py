@@ -23,6 +23,7 @@ from ..robot import Robot
 from ..speed import SpeedField
 from ..validate import path_length, validate_path
 from .base import PlanResult
+from .common import check_point
 
 
 class FMMPlanner:
@@ -78,17 +79,6 @@ class FMMPlanner:
         return f, grad, False
 
     # --- planning ----------------------------------------------------------------------------
-    def _check_input(self, q: np.ndarray, what: str) -> str | None:
-        if q.shape != (self.dof,):
-            return f"{what} must have {self.dof} coordinates, got shape {q.shape}"
-        if not np.all(np.isfinite(q)):
-            return f"{what} has non-finite coordinates"
-        if np.any(q < self.robot.lower) or np.any(q > self.robot.upper):
-            return f"{what} {q.tolist()} is outside the bounds"
-        if not float(self.robot.exact_clearance(q[None])[0]) > self.min_clearance:
-            return f"{what} {q.tolist()} is in collision"
-        return None
-
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
         """start, goal: (dof,) unit coordinates -> PlanResult(planner="fmm").
 
@@ -96,13 +86,11 @@ class FMMPlanner:
         reported as a failure.
         """
         t0 = time.perf_counter()
-        start = np.asarray(start, dtype=np.float64).reshape(-1)
-        goal = np.asarray(goal, dtype=np.float64).reshape(-1)
         empty = np.zeros((0, self.dof))
-        for q, what in ((start, "start"), (goal, "goal")):
-            err = self._check_input(q, what)
-            if err:
-                return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=err)
+        err_s, start = check_point(self.robot, start, "start", self.min_clearance)
+        err_g, goal = check_point(self.robot, goal, "goal", self.min_clearance)
+        if err_s or err_g:
+            return PlanResult(False, empty, time.perf_counter() - t0, self.name, error=err_s or err_g)
         try:
             f, grad, cached = self.field(goal)
         except ValueError as e:

@@ -6,7 +6,6 @@ certified free, then the path is shortcut and validated.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,15 +14,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import (
-    MarchConfig,
-    check_batch,
-    error_result,
-    finish_path,
-    march,
-    safe_step,
-    step_limit,
-)
+from .common import MarchConfig, plan_by_march, safe_step, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -60,43 +51,11 @@ class GradientPlanner:
                                np.asarray(goal)[None] if np.ndim(goal) == 1 else goal, time_limit)[0]
 
     def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
-        """starts, goals: (P, dof). time_limit: seconds for the whole batch.
-
-        planning_time_s is the batch time / P; info["latency_s"] when the result was ready.
-        """
-        t0 = time.perf_counter()
+        """starts, goals: (P, dof). time_limit: seconds for the whole batch."""
         cfg = self.cfg
         limit = cfg.time_limit if time_limit is None else time_limit
-        errors, S, G = check_batch(self.robot, starts, goals)
-        ok = [p for p, e in enumerate(errors) if e is None]
-        results: list[PlanResult | None] = [None] * len(errors)
-        for p, e in enumerate(errors):
-            if e is not None:
-                results[p] = error_result(self.name, e, S[p], t0)
-        if ok:
-            try:
-                paths, reached, iters, _ = march(self.robot, self.cost, S[ok], G[ok], self._step, {}, cfg.march,
-                                                 t0 + limit)
-            except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
-                return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, self.name,
-                                        error=f"planner failed: {e}") for p, r in enumerate(results)]
-            march_time = time.perf_counter() - t0
-            for j, p in enumerate(ok):
-                info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors)}
-                if not reached[j]:
-                    why = "time limit" if iters[j] < cfg.march.max_iters else "max iterations"
-                    results[p] = PlanResult(False, paths[j], march_time, self.name,
-                                            error=f"goal not reached ({why})", info=info)
-                    continue
-                results[p] = finish_path(self.robot, paths[j], self.name, 0.0, cfg.shortcut, info)
-        total = time.perf_counter() - t0
-        out = []
-        for r in results:
-            assert r is not None
-            r.info["latency_s"] = total if not r.info.get("input_error") else r.planning_time_s
-            r.planning_time_s = total / len(results)
-            out.append(r)
-        return out
+        return plan_by_march(self.name, self.robot, self.cost, starts, goals, limit, self._step,
+                             lambda S, G: ({}, False), cfg.march, cfg.shortcut)
 
     def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
         """x, g: (A, dof); free: (A,) clearance / L -> x_new (A, dof)."""

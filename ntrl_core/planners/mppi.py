@@ -11,7 +11,6 @@ is shortcut and validated.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,16 +19,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import (
-    MarchConfig,
-    check_batch,
-    clearance_of,
-    error_result,
-    finish_path,
-    march,
-    safe_step,
-    step_limit,
-)
+from .common import MarchConfig, clearance_of, plan_by_march, safe_step, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -81,50 +71,18 @@ class MPPIPlanner:
                                np.asarray(goal)[None] if np.ndim(goal) == 1 else goal, time_limit)[0]
 
     def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
-        """starts, goals: (P, dof). time_limit: seconds for the whole batch (all advance together).
-
-        planning_time_s of each result is the batch's time divided by P (amortised);
-        info["latency_s"] is when that problem's result was ready.
-        """
-        t0 = time.perf_counter()
+        """starts, goals: (P, dof). time_limit: seconds for the whole batch (all advance together)."""
         cfg = self.cfg
+        dt, dev = cfg.march.dtype, cfg.march.device
+        self._bounds = (torch.as_tensor(self.robot.lower, dtype=dt, device=dev),
+                        torch.as_tensor(self.robot.upper, dtype=dt, device=dev))
+
+        def init(S: np.ndarray, G: np.ndarray) -> tuple[dict[str, Tensor], bool]:
+            return {"mean": self._init_mean(S, G)}, cfg.grad_init
+
         limit = cfg.time_limit if time_limit is None else time_limit
-        errors, S, G = check_batch(self.robot, starts, goals)
-        ok = [p for p, e in enumerate(errors) if e is None]
-        results: list[PlanResult | None] = [None] * len(errors)
-        for p, e in enumerate(errors):
-            if e is not None:
-                results[p] = error_result(self.name, e, S[p], t0)
-        if ok:
-            S_ok, G_ok = S[ok], G[ok]
-            dt, dev = cfg.march.dtype, cfg.march.device
-            self._bounds = (torch.as_tensor(self.robot.lower, dtype=dt, device=dev),
-                            torch.as_tensor(self.robot.upper, dtype=dt, device=dev))
-            try:
-                mean = self._init_mean(S_ok, G_ok)
-                paths, reached, iters, _ = march(self.robot, self.cost, S_ok, G_ok, self._step, {"mean": mean},
-                                                 cfg.march, t0 + limit, goals_set=cfg.grad_init)
-            except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
-                return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, self.name,
-                                        error=f"planner failed: {e}") for p, r in enumerate(results)]
-            march_time = time.perf_counter() - t0
-            rng = np.random.default_rng(cfg.seed)
-            for j, p in enumerate(ok):
-                info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors)}
-                if not reached[j]:
-                    why = "time limit" if iters[j] < cfg.march.max_iters else "max iterations"
-                    results[p] = PlanResult(False, paths[j], march_time / len(errors), self.name,
-                                            error=f"goal not reached ({why})", info=info)
-                    continue
-                results[p] = finish_path(self.robot, paths[j], self.name, 0.0, cfg.shortcut, info, rng)
-        total = time.perf_counter() - t0
-        out = []
-        for r in results:
-            assert r is not None
-            r.info["latency_s"] = total if not r.info.get("input_error") else r.planning_time_s
-            r.planning_time_s = total / len(results)
-            out.append(r)
-        return out
+        return plan_by_march(self.name, self.robot, self.cost, starts, goals, limit, self._step, init,
+                             cfg.march, cfg.shortcut, np.random.default_rng(cfg.seed))
 
     def _init_mean(self, S: np.ndarray, G: np.ndarray) -> Tensor:
         """S, G: (A, dof) -> initial mean actions (A, H, dof): zeros, or min_step along -grad T."""
