@@ -82,3 +82,9 @@ class PointRobot:
 
     def exact_clearance(self, q: np.ndarray) -> np.ndarray:
         return self.scene.exact_clearance(q) - self.radius / self.scene.scale
+
+    def is_free(self, q: np.ndarray) -> np.ndarray:
+        """(N, dof) -> (N,) bool, exact; the sampling planners' fast validity check."""
+        if self.radius == 0:
+            return self.scene.is_free(q)
+        return self.exact_clearance(q) > 0

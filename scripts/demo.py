@@ -67,7 +67,8 @@ def main() -> int:
         for pl in PLANNERS:
             planner = run.planner(pl)
             t0 = time.perf_counter()
-            res = [planner.plan(a, b, args.time_limit) for a, b in zip(starts, goals)]
+            limit = None if pl == "fmm" else args.time_limit  # fast marching is not anytime
+            res = [planner.plan(a, b, limit) for a, b in zip(starts, goals)]
             wall = time.perf_counter() - t0
             sm = summarise(res)
             rows.append((name, pl, sm["success_rate"], sm["median_time_s"], sm["mean_length"] * run.scene.scale,

@@ -407,3 +407,26 @@ def test_broken_cost_reports_error() -> None:
         res = pl.plan_batch(np.array([[-0.3, -0.2], [0.0, 0.0]]), np.array([[0.3, -0.2], [0.3, 0.3]]))
         assert not res[0].success and "field exploded" in res[0].error
         assert res[1].error == "start is in collision"
+
+
+def test_fallback_gives_the_primary_only_its_share_of_the_time_limit() -> None:
+    from ntrl_core.planners.fallback import FallbackPlanner
+
+    seen = {}
+
+    class Recorder:
+        name = "recorder"
+
+        def plan_batch(self, starts, goals, time_limit=None):
+            seen["limit"] = time_limit
+            return [PlanResult(False, np.asarray(starts)[p][None], 0.0, self.name, error="nope",
+                               info={"latency_s": 0.0}) for p in range(len(starts))]
+
+        def plan(self, start, goal, time_limit=None):
+            seen["backup_limit"] = time_limit
+            return PlanResult(True, np.stack([start, goal]), 0.0, "backup", length=1.0)
+
+    fb = FallbackPlanner(Recorder(), Recorder(), primary_fraction=0.25)
+    r = fb.plan(np.zeros(2), np.ones(2), 4.0)
+    assert seen["limit"] == pytest.approx(1.0) and seen["backup_limit"] == pytest.approx(4.0)
+    assert r.success and r.planner == "backup" and r.info["fallback"]

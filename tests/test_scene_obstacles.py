@@ -324,3 +324,15 @@ def test_all_kinds_implement_the_protocol():
         assert ob.surface_samples(5, rng).shape == (5, ob.dim)
         lo, hi = ob.bounds()
         assert lo.shape == hi.shape == (ob.dim,) and np.all(lo <= hi)
+
+
+def test_is_free_agrees_with_the_sign_of_the_exact_clearance():
+    from ntrl_core.scene.io import load_scene
+
+    rng = np.random.default_rng(3)
+    for name in ("maze_a", "c3d_0", "indoor_0", "example_cloud"):
+        scene = load_scene(f"config/scenes/{name}.yaml")
+        u = rng.uniform(scene.unit_lower, scene.unit_upper, size=(4000, scene.dim))
+        c = scene.exact_clearance(u)
+        away = np.abs(c) > 1e-9  # the boundary itself is measure zero
+        assert np.array_equal(scene.is_free(u)[away], (c > 0)[away]), name

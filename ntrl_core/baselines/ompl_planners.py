@@ -140,8 +140,14 @@ class OMPLPlanner:
         self.si = ob.SpaceInformation(self.space)
         robot, margin = self.robot, self.min_clearance
 
+        is_free = getattr(robot, "is_free", None)
+
         def valid(s) -> bool:
             q = np.array([[s[i] for i in range(dof)]])
+            # the exact occupancy test where the robot has one (a pixel lookup for images):
+            # validate_path still certifies every returned path against the margin
+            if is_free is not None and margin <= 1e-6:
+                return bool(is_free(q)[0])
             return bool(robot.exact_clearance(q)[0] > margin)
 
         self._valid = valid  # keep the callback alive as long as the planner

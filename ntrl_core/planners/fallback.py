@@ -20,15 +20,19 @@ class FallbackPlanner:
 
     The result's ``planner`` names whichever planner produced the path; info["fallback"] is True
     when the backup was run (info["primary_error"] keeps why the primary failed). Input errors
-    (bad shapes, start in collision, ...) are not retried. time_limit is per problem: the backup
-    gets what the primary's latency left of it (at least ``min_backup_time``).
+    (bad shapes, start in collision, ...) are not retried. time_limit is per problem: the primary
+    may use ``primary_fraction`` of it (a learned planner that has not arrived by then is stuck in
+    a local minimum), the backup gets what the primary left (at least ``min_backup_time``).
     """
 
     def __init__(self, primary: Planner, backup: Planner, min_backup_time: float = 0.05,
-                 default_time_limit: float = 5.0) -> None:
+                 default_time_limit: float = 5.0, primary_fraction: float = 0.25) -> None:
+        if not 0 < primary_fraction <= 1:
+            raise ValueError("primary_fraction must be in (0, 1]")
         self.primary = primary
         self.backup = backup
         self.min_backup_time = min_backup_time
+        self.primary_fraction = primary_fraction
         self.default_time_limit = default_time_limit
         self.name = f"{primary.name}+{backup.name}"
 
@@ -40,7 +44,7 @@ class FallbackPlanner:
     def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
         """starts, goals: (P, dof)."""
         limit = self.default_time_limit if time_limit is None else time_limit
-        prim = self.primary.plan_batch(starts, goals, limit)
+        prim = self.primary.plan_batch(starts, goals, limit * self.primary_fraction)
         out: list[PlanResult] = []
         for p, r in enumerate(prim):
             if r.success or r.info.get("input_error"):

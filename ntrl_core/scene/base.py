@@ -141,6 +141,19 @@ class Scene:
                 d = np.minimum(d, ob.exact_distance(x) / self.scale)
         return d
 
+    def is_free(self, u: np.ndarray) -> np.ndarray:
+        """Exact occupancy test, cheaper than the clearance where the obstacle kind allows
+        (pixel lookup for images). u: (N, dim) unit coords -> (N,) bool (strictly inside the
+        bounds and in no obstacle)."""
+        u = np.asarray(u, dtype=np.float64).reshape(-1, self.dim)
+        free = np.all((u > self._ulo) & (u < self._uhi), axis=1)
+        if self.obstacles and free.any():
+            x = self.from_unit(u)
+            for ob in self.obstacles:
+                inside = getattr(ob, "inside", None)
+                free &= ~inside(x) if inside is not None else ob.exact_distance(x) > 0
+        return free
+
     def surface_samples(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """About n obstacle-surface points in unit coordinates, shared among obstacles by count."""
         if not self.obstacles:

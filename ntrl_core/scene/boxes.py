@@ -186,6 +186,10 @@ class Boxes:
             out[i : i + _CHUNK] = (np.sqrt(np.einsum("bmd,bmd->bm", q, q)) + inside).min(-1)
         return out
 
+    def inside(self, x: np.ndarray) -> np.ndarray:
+        """Whether each point lies inside some box (closed boxes). x: (N, dim) -> (N,) bool."""
+        return self.exact_distance(x) <= 0
+
     def corners(self) -> np.ndarray:
         """World coordinates of every box corner: (M, 2**dim, dim)."""
         signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * self.dim, indexing="ij")).reshape(self.dim, -1).T
