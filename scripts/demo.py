@@ -56,10 +56,13 @@ def main() -> int:
     fig = out / "maze_a_contours.png"
     from ntrl_core.plots import plot_field
 
-    s, g = problems(maze, 3, seed=1)
-    paths = [maze.planner("mppi").plan(a, b).path for a, b in zip(s, g)]
-    plot_field(maze, g[0], fig, paths=[p for p in paths if len(p) > 1])
-    print(f"[demo] contour figure: {fig}")
+    # four starts to the goal the figure shows; only validated successes are drawn
+    s, g = problems(maze, 4, seed=1)
+    planner = maze.planner("fallback")
+    res = [planner.plan(a, g[0], args.time_limit) for a in s]
+    plot_field(maze, g[0], fig, paths=[r.path for r in res if r.success])
+    print(f"[demo] contour figure: {fig} (paths to the starred goal, solved by "
+          f"{', '.join(r.planner for r in res if r.success) or 'none'})")
 
     rows = []
     for name, run in runs.items():
