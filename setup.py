@@ -45,6 +45,7 @@ setup(
             "rosbags>=0.10",
             "mcap>=1.1",
             "mcap-ros2-support>=0.5",
+            "colcon-common-extensions>=0.3",
         ],
     },
     zip_safe=True,

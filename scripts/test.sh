@@ -11,3 +11,4 @@ fi
 export NTRL_CACHE="${NTRL_CACHE:-$root/.ntrl_cache}"
 ruff check ntrl_core ntrl_ros tests scripts launch
 python -m pytest -q -p no:cacheprovider "$@" tests
+bash scripts/check_colcon.sh
