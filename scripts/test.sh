@@ -10,5 +10,6 @@ fi
 # keep the sample cache inside the checkout so runs never touch the user's home in CI
 export NTRL_CACHE="${NTRL_CACHE:-$root/.ntrl_cache}"
 ruff check ntrl_core ntrl_ros tests scripts launch
-python -m pytest -q -p no:cacheprovider "$@" tests
 bash scripts/check_colcon.sh
+# last, so that pytest's summary closes the output
+python -m pytest -q -p no:cacheprovider "$@" tests
