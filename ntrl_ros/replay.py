@@ -32,7 +32,7 @@ class ReplayError(ValueError):
     """The bag or the output cannot be used (a user error)."""
 
 
-def _request(ev: Any, names: list[str], f: MsgFactory):
+def request_from_event(ev: Any, names: list[str], f: MsgFactory):
     """PlanPath_Request from a PlanEvent's request fields (rebuilt in our typestore)."""
     def state(js):
         try:
@@ -115,7 +115,7 @@ def replay(bag: str | Path, out: str | Path, checkpoint: str | Path | None = Non
                     trainer.wait(training_timeout)
                 run = current["run"]
                 names = list(run.robot.joint_names) if run is not None else names_default
-                req = _request(msg, names, f)
+                req = request_from_event(msg, names, f)
                 resp = service.handle(req)
                 ev = service.event(req, resp, (t // 1_000_000_000, t % 1_000_000_000), service.last_latency)
                 log.write(EVENTS, ev, t)
