@@ -2,6 +2,8 @@
 import ast
 import dataclasses
 import re
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -169,6 +171,15 @@ def test_interface_package_lists_every_definition():
 
 
 def test_core_stays_ros_free():
+    """ntrl_core never imports rclpy, and ntrl_ros only from inside the command line's functions
+    (the one place allowed to reach across); importing the core loads no ROS module."""
     for src in (ROOT / "ntrl_core").rglob("*.py"):
         text = src.read_text()
-        assert not re.search(r"^\s*(from|import)\s+(ntrl_ros|rclpy)\b", text, flags=re.M), src
+        assert not re.search(r"^\s*(from|import)\s+rclpy\b", text, flags=re.M), src
+        assert not re.search(r"^(from|import)\s+ntrl_ros\b", text, flags=re.M), src  # module level
+        if src.name != "cli.py":
+            assert not re.search(r"^\s*(from|import)\s+ntrl_ros\b", text, flags=re.M), src
+    code = ("import sys, ntrl_core.cli, ntrl_core.run, ntrl_core.train; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('ntrl_ros', 'rclpy', 'rosbags')]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
