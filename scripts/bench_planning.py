@@ -51,6 +51,7 @@ def main() -> int:
     ap.add_argument("--planners", nargs="+", default=["mppi", "gradient", "fallback", "rrtconnect", "prm", "fmm"])
     ap.add_argument("--time-limit", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fmm-grid", type=int, default=None, help="fast-marching grid (default 256 in 2D, 96 in 3D)")
     ap.add_argument("--json")
     a = ap.parse_args()
     torch.set_num_threads(torch.get_num_threads())
@@ -66,7 +67,14 @@ def main() -> int:
             extra["ntf"] = Run.load(a.ntf[i])
         if i < len(a.pntf):
             extra["pntf"] = Run.load(a.pntf[i])
-        jobs = [(p, run.planner(p)) for p in a.planners]
+        def planner(name):
+            if name == "fmm" and a.fmm_grid:
+                from ntrl_core.planners.fmm_planner import FMMPlanner
+
+                return FMMPlanner(run.robot, run.speed, n=a.fmm_grid)
+            return run.planner(name)
+
+        jobs = [(p, planner(p)) for p in a.planners]
         jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go())) for k, r in extra.items()]
         results = {}
         for name, planner in jobs:
