@@ -38,6 +38,14 @@ def problems(run: Run, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(s[:n]), np.array(g[:n])
 
 
+def make_bench_planner(run: Run, name: str, fmm_grid: int | None):
+    if name == "fmm" and fmm_grid:
+        from ntrl_core.planners.fmm_planner import FMMPlanner
+
+        return FMMPlanner(run.robot, run.speed, n=fmm_grid)
+    return run.planner(name)
+
+
 def run_planner(planner, starts, goals, time_limit):
     return [planner.plan(a, b, time_limit) for a, b in zip(starts, goals)]
 
@@ -67,14 +75,7 @@ def main() -> int:
             extra["ntf"] = Run.load(a.ntf[i])
         if i < len(a.pntf):
             extra["pntf"] = Run.load(a.pntf[i])
-        def planner(name):
-            if name == "fmm" and a.fmm_grid:
-                from ntrl_core.planners.fmm_planner import FMMPlanner
-
-                return FMMPlanner(run.robot, run.speed, n=a.fmm_grid)
-            return run.planner(name)
-
-        jobs = [(p, planner(p)) for p in a.planners]
+        jobs = [(p, make_bench_planner(run, p, a.fmm_grid)) for p in a.planners]
         jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go())) for k, r in extra.items()]
         results = {}
         for name, planner in jobs:
