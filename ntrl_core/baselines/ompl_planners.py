@@ -7,11 +7,12 @@ validity checkers, and ``ob.MotionValidator`` can be subclassed in Python. ``ou.
 seeds OMPL's global RNG (it must be called before the first RNG is created, so the seed only
 takes effect once per process: tests seed early; repeated runs in one process differ).
 
-Motion checking. By default (``resolution=None``) motions are checked by a Python motion
-validator that *certifies* each segment exactly, walking it in steps of the clearance (the same
-sphere tracing as ``validate_path``), so OMPL and our judge agree. With ``resolution=f`` OMPL's
-discrete checker is used instead, sampling states every f x (maximum extent of the space) along a
-motion — faster per motion but not exact. Either way the final path is judged by
+Motion checking. By default (``resolution=0.001``) a Python motion validator samples each
+motion every 0.001 x (longest extent of the space) and tests all samples in one vectorised call
+(``robot.is_free``: a pixel lookup for images), which is what makes RRTConnect usable in a maze:
+the cost of a Python callback is the call, not the points. With ``resolution=None`` each motion is
+*certified* exactly, walking it in steps of the clearance (the same sphere tracing as
+``validate_path``), at one Python call per step. Either way the final path is judged by
 ``validate_path``; a path that fails is re-simplified once at a 10x finer resolution and, if it
 still fails, reported as a failure.
 
@@ -69,7 +70,30 @@ def _segment_free(robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: flo
     return False
 
 
+def _segment_free_sampled(robot: Robot, a: np.ndarray, b: np.ndarray, step: float, min_clearance: float) -> bool:
+    """Sampled check of a -> b: every point ``step`` apart is free, tested in ONE vectorised call
+    (the cost of a Python validity callback is its call, not its points)."""
+    n = max(int(np.ceil(float(np.linalg.norm(b - a)) / step)), 1)
+    q = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+    is_free = getattr(robot, "is_free", None)
+    if is_free is not None and min_clearance <= 1e-6:
+        return bool(is_free(q).all())
+    return bool((robot.exact_clearance(q) > min_clearance).all())
+
+
 if ob is not None:
+
+    class _SampledMotionValidator(ob.MotionValidator):
+        """Batched sampled motion check; validate_path certifies the final path exactly."""
+
+        def __init__(self, si, robot: Robot, step: float, min_clearance: float) -> None:
+            super().__init__(si)
+            self._robot, self._step, self._min, self._dof = robot, step, min_clearance, robot.dof
+
+        def checkMotion(self, s1, s2) -> bool:
+            a = np.array([s1[i] for i in range(self._dof)])
+            b = np.array([s2[i] for i in range(self._dof)])
+            return _segment_free_sampled(self._robot, a, b, self._step, self._min)
 
     class _ExactMotionValidator(ob.MotionValidator):
         """Certified straight-line motion check (see module docstring)."""
@@ -94,8 +118,11 @@ class OMPLPlanner:
 
     algorithm: "rrtconnect" | "prm" | "prmstar" | "rrtstar" ("lazyprm" is not bound: ValueError).
     simplify: run ``SimpleSetup.simplifySolution`` (at most 1 s, within the time limit).
-    resolution: None for exact certified motion checks; else OMPL's discrete check at this
-    fraction of the space's maximum extent. seed: OMPL's global seed (first use per process).
+    resolution: the motion check samples each segment at this fraction of the space's longest
+    extent and tests all samples in one vectorised call (default 0.001; in a 10 x 10 maze 100 % of
+    problems in 0.5 s median, against 70 % in 2.3 s for the exact walk, whose per-step Python
+    calls dominate); None: exact certified motion checks. Either way validate_path certifies
+    the returned path. seed: OMPL's global seed (first use per process).
     range_: the tree planners' maximum extension length (OMPL's default when None).
     """
 
@@ -104,7 +131,7 @@ class OMPLPlanner:
         robot: Robot,
         algorithm: str = "rrtconnect",
         simplify: bool = True,
-        resolution: float | None = None,
+        resolution: float | None = 0.001,
         min_clearance: float = 1e-6,
         seed: int | None = 1,
         range_: float | None = None,
@@ -156,7 +183,10 @@ class OMPLPlanner:
             self._mv = _ExactMotionValidator(self.si, robot, margin)
             self.si.setMotionValidator(self._mv)
         else:
-            self.si.setStateValidityCheckingResolution(float(self.resolution))
+            # resolution: fraction of the longest extent of the unit bounds, as OMPL counts it
+            extent = float(np.max(np.asarray(self.robot.upper) - np.asarray(self.robot.lower)))
+            self._mv = _SampledMotionValidator(self.si, robot, float(self.resolution) * extent, margin)
+            self.si.setMotionValidator(self._mv)
         self.si.setup()
         self.ss = og.SimpleSetup(self.si)
         if self.algorithm == "rrtconnect":
