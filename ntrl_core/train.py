@@ -130,7 +130,10 @@ def train(
             prev_loss = epoch_loss
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
-            if evaluator is not None and tc.eval_every and (epoch % tc.eval_every == 0 or epoch == tc.epochs):
+            out_of_time = tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s
+            last = epoch == tc.epochs or out_of_time
+            # the epoch that ends the run is always evaluated, or its training would be thrown away
+            if evaluator is not None and tc.eval_every and (epoch % tc.eval_every == 0 or last):
                 model.eval()
                 rec.update(evaluator(model))
                 err = rec.get("rel_error", math.inf)
@@ -146,7 +149,7 @@ def train(
             bar.set_postfix(**shown)
             if tc.target_rel_error is not None and rec.get("rel_error", math.inf) <= tc.target_rel_error:
                 break
-            if tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s:
+            if out_of_time:
                 break
     finally:
         if log_f:

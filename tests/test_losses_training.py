@@ -199,3 +199,18 @@ def test_point_cloud_model_trains_on_several_scenes_at_once(tmp_path):
     with pytest.raises(ValueError, match="point-cloud model"):
         cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
         train(robots, samples, cfg, progress=False)
+
+
+def test_the_epoch_that_ends_a_time_budgeted_run_is_evaluated(tmp_path):
+    scene = Scene(2, [0, 0], [1, 1])
+    robot = PointRobot(scene)
+    speed = SpeedField(robot, SpeedConfig(), "generic")
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 1000, 64, 1
+    cfg.train.eval_every, cfg.train.time_budget_s = 1000, 0.5
+    samples = make_samples(robot, speed, SampleConfig(n_pairs=500, cache_dir=str(tmp_path)))
+    calls = []
+    _, records = train(robot, samples, cfg, tmp_path / "run", progress=False,
+                       evaluator=lambda m: calls.append(1) or {"rel_error": 0.5})
+    assert len(records) < 1000 and len(calls) == 1 and "rel_error" in records[-1]
