@@ -69,6 +69,7 @@ def test_every_metric_is_zero_on_the_diagonal_and_non_negative(name):
 @pytest.mark.parametrize("cfg", [
     dict(), dict(metric="euclidean"), dict(metric="iqe"), dict(metric="pqe"), dict(metric="mrn"),
     dict(metric="deepnorm"), dict(point_cloud=True, tokens=8, token_dim=16), dict(kind="ntf"),
+    dict(euclidean_prior=True), dict(euclidean_prior=True, metric="iqe"),
 ])
 @pytest.mark.parametrize("dof", [2, 3])
 def test_tangent_gradients_match_autograd(cfg, dof):
@@ -125,3 +126,16 @@ def test_point_cloud_conditioning_changes_the_field():
     assert not torch.allclose(m(q, -q, a), m(q, -q, b))
     with pytest.raises(ValueError, match="point cloud"):
         m.encode_cloud(None)
+
+
+@settings(max_examples=30, deadline=None)
+@given(coords)
+def test_euclidean_prior_keeps_a_metric_and_bounds_t_below_by_the_distance(v):
+    m = _model(euclidean_prior=True)
+    a, b, c = (torch.tensor(v[i:i + 2], dtype=torch.float64)[None] for i in (0, 2, 4))
+    with torch.no_grad():
+        tab = float(m(a, b))
+        assert tab >= float((a - b).norm()) - 1e-9  # the true T is never below the straight line
+        assert tab == pytest.approx(float(m(b, a)), abs=1e-12)
+        slack = 0.2 * 8 * (np.log(8) / 10 + 1e-3) * 2
+        assert float(m(a, c)) <= float(m(a, b) + m(b, c)) + slack

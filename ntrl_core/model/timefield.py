@@ -29,6 +29,9 @@ class ModelConfig:
     blocks: int = 2
     latent: int = 256  # a x b = 16 x 16
     scale: float = 0.2  # c: 0.2 point robots, 0.1 arms
+    #: T = |q_s - q_g| + D(f(q_s), f(q_g)): the exact lower bound (speed <= 1) built in, D learns
+    #: the excess; a sum of metrics is a metric. Off by default until measured (docs/RESULTS.md).
+    euclidean_prior: bool = False
     #: condition on an obstacle point cloud (the paper's generalising model)
     point_cloud: bool = False
     tokens: int = 64
@@ -87,7 +90,10 @@ class TimeField(nn.Module):
     def time_from_embeddings(self, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor) -> Tensor:
         """(..., dof) configurations and their (..., latent) embeddings -> T (...)."""
         if self.metric is not None:
-            return self.metric(fs, fg)
+            t = self.metric(fs, fg)
+            if self.cfg.euclidean_prior:
+                t = t + torch.sqrt(((qs - qg) ** 2).sum(-1) + 1e-12)
+            return t
         sym = torch.cat([torch.maximum(fs, fg), torch.minimum(fs, fg)], dim=-1)
         tau = torch.sigmoid(self.tau(sym).squeeze(-1)).clamp_min(1e-4)
         dist = torch.sqrt(((qs - qg) ** 2).sum(-1) + 1e-8)
@@ -122,7 +128,16 @@ class TimeField(nn.Module):
                 gx, gy = torch.autograd.grad(t.sum(), (xs, xg), create_graph=torch.is_grad_enabled())
         gs = torch.einsum("bkf,bf->bk", tf[:b], gx)
         gg = torch.einsum("bkf,bf->bk", tf[b:], gy)
+        if self.cfg.euclidean_prior:
+            t, gs, gg = self._add_prior(qs, qg, t, gs, gg)
         return t, gs, gg, fs, fg
+
+    @staticmethod
+    def _add_prior(qs: Tensor, qg: Tensor, t: Tensor, gs: Tensor, gg: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        d = qs - qg
+        n = torch.sqrt((d * d).sum(-1) + 1e-12)
+        u = d / n[:, None]
+        return t + n, gs + u, gg - u
 
     def time_and_grad_autograd(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None,
                                with_embeddings: bool = False):
@@ -169,6 +184,9 @@ class FieldCostToGo:
             with torch.inference_mode():
                 fx, tf = m.embed_tangent(x, self.ctx)
                 t, gx, _ = m.metric.analytic_grad(fx, self.fg)
-                return t, torch.einsum("bkf,bf->bk", tf, gx)
+                g = torch.einsum("bkf,bf->bk", tf, gx)
+                if m.cfg.euclidean_prior:
+                    t, g, _ = m._add_prior(x, self.goals, t, g, g)
+                return t, g
         t, gs, _ = m.time_and_grad_autograd(x, self.goals, self.ctx)
         return t.detach(), gs.detach()
