@@ -50,9 +50,26 @@ def run_planner(planner, starts, goals, time_limit):
     return [planner.plan(a, b, time_limit) for a, b in zip(starts, goals)]
 
 
+def table(reports: list[dict]) -> str:
+    """Markdown table of one or more JSON reports of this script."""
+    rows = ["| scene | planner | success | median ms | mean length | length / FMM | length / RRTC | solved by |",
+            "|---|---|---:|---:|---:|---:|---:|---|"]
+    for rep in reports:
+        for scene, planners in rep["scenes"].items():
+            for name, s in planners.items():
+                ms = 1e3 * s.get("amortised_time_s", s["median_time_s"])
+                lf, lr = (f"{v:.3f}" if v else "-" for v in (s.get("length_vs_fmm_median"),
+                                                              s.get("length_vs_rrtconnect_mean")))
+                by = ", ".join(f"{k} {v}" for k, v in s.get("solved_by", {}).items())
+                rows.append(f"| {scene} | {name} | {s['success_rate']:.0%} | {ms:.1f} | {s['mean_length']:.3f} | "
+                            f"{lf} | {lr} | {by} |")
+    return "\n".join(rows)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("runs", nargs="+")
+    ap.add_argument("runs", nargs="*")
+    ap.add_argument("--merge", nargs="+", help="print one markdown table from earlier JSON reports")
     ap.add_argument("--ntf", nargs="*", default=[], help="NTF runs, one per RUN, same order (optional)")
     ap.add_argument("--pntf", nargs="*", default=[], help="P-NTF runs, one per RUN, same order (optional)")
     ap.add_argument("--problems", type=int, default=100)
@@ -62,6 +79,9 @@ def main() -> int:
     ap.add_argument("--fmm-grid", type=int, default=None, help="fast-marching grid (default 256 in 2D, 96 in 3D)")
     ap.add_argument("--json")
     a = ap.parse_args()
+    if a.merge:
+        print(table([json.loads(Path(f).read_text()) for f in a.merge]))
+        return 0
     torch.set_num_threads(torch.get_num_threads())
     report = {"meta": {"date": time.strftime("%Y-%m-%d"), "machine": platform.processor() or platform.machine(),
                        "threads": torch.get_num_threads(), "torch": torch.__version__,
