@@ -63,7 +63,8 @@ def test_every_metric_is_zero_on_the_diagonal_and_non_negative(name):
     g = torch.Generator().manual_seed(2)
     x, y = torch.randn(50, 64, generator=g, dtype=torch.float64), torch.randn(50, 64, generator=g, dtype=torch.float64)
     assert torch.all(met(x, y) >= -1e-12)
-    assert float(met(x, x).abs().max()) < 0.01 * float(met(x, y).mean())
+    with torch.no_grad():
+        assert float(met(x, x).abs().max()) < 0.01 * float(met(x, y).mean())
 
 
 @pytest.mark.parametrize("cfg", [
