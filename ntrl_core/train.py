@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from .checkpoint import save_checkpoint
+from .checkpoint import load_checkpoint, save_checkpoint
 from .config import RunConfig
 from .losses import Batch, ntrl_loss
 from .model.timefield import TimeField
@@ -154,12 +154,10 @@ def train(
     finally:
         if log_f:
             log_f.close()
-    if out and not (out / "checkpoint.pt").exists() or (out and not math.isfinite(best_err)):
-        save_checkpoint(out / "checkpoint.pt", model, cfg.to_dict(), {"epoch": records[-1]["epoch"] if records else 0})
     if out and math.isfinite(best_err):
         # hand back the best evaluated state, which is what the checkpoint holds
-        from .checkpoint import load_checkpoint
-
         model, _ = load_checkpoint(out / "checkpoint.pt", device=str(device))
+    elif out:
+        save_checkpoint(out / "checkpoint.pt", model, cfg.to_dict(), {"epoch": records[-1]["epoch"] if records else 0})
     model.eval()
     return model, records

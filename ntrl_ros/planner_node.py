@@ -14,7 +14,6 @@ Without rclpy ``main()`` prints one line and exits 1; the module itself imports 
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from .bag import EVENTS, PATH, RunBag, stamp_ns, trajectory_to_path
 from .conversions import CloudAccumulator, pointcloud2_to_xyz
 from .interfaces import MsgFactory
 from .planning import ErrorCode, PlanService, PlanServiceConfig
+from .spin import spin
 
 EXE = "planner"  # the console script: ros2 run ntrl_ros planner
 NODE = "ntrl_planner"
@@ -145,18 +145,7 @@ class PlannerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    if rclpy is None:
-        print(f"ntrl_ros {EXE}: rclpy is not available; source a ROS 2 Jazzy workspace", file=sys.stderr)
-        sys.exit(1)
-    rclpy.init(args=args)
-    node = PlannerNode()
-    try:
-        rclpy.spin(node)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin(EXE, rclpy, PlannerNode, args)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ Subscribes ``cloud_topic`` (sensor_msgs/msg/PointCloud2); publishes ``training_s
 """
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ except ImportError:  # pragma: no cover - exercised on machines without ROS
 from .bag import STATUS, RunBag, stamp_ns
 from .conversions import StaticTransform, pointcloud2_to_xyz
 from .interfaces import MsgFactory
+from .spin import spin
 from .trainer import FAILED, STATE_NAMES, TrainerConfig, TrainerLogic
 
 EXE = "trainer"  # the console script: ros2 run ntrl_ros trainer
@@ -118,18 +118,7 @@ class TrainerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    if rclpy is None:
-        print(f"ntrl_ros {EXE}: rclpy is not available; source a ROS 2 Jazzy workspace", file=sys.stderr)
-        sys.exit(1)
-    rclpy.init(args=args)
-    node = TrainerNode()
-    try:
-        rclpy.spin(node)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin(EXE, rclpy, TrainerNode, args)
 
 
 if __name__ == "__main__":

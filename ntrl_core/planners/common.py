@@ -22,6 +22,12 @@ from .cost import CostToGo
 from .shortcut import ShortcutConfig, shortcut_path
 
 
+def plan_one(planner, start, goal, time_limit: float | None) -> PlanResult:
+    """One problem through ``planner.plan_batch``. start, goal: (dof,) (or (1, dof))."""
+    s, g = np.asarray(start), np.asarray(goal)
+    return planner.plan_batch(s[None] if s.ndim == 1 else s, g[None] if g.ndim == 1 else g, time_limit)[0]
+
+
 def check_point(robot: Robot, q, what: str, min_clearance: float = 0.0) -> tuple[str | None, np.ndarray]:
     """Check one configuration (every planner's input check). -> (error or None, q (dof,) float64)."""
     try:

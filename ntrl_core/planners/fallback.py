@@ -10,7 +10,7 @@ import torch
 
 from ..robot import Robot
 from .base import Planner, PlanResult
-from .common import check_batch, check_problem, error_result, finish_path
+from .common import check_batch, check_problem, error_result, finish_path, plan_one
 from .cost import CostToGo
 from .shortcut import ShortcutConfig, segments_clear
 
@@ -38,8 +38,7 @@ class FallbackPlanner:
 
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
         """start, goal: (dof,) unit coordinates."""
-        return self.plan_batch(np.asarray(start)[None] if np.ndim(start) == 1 else start,
-                               np.asarray(goal)[None] if np.ndim(goal) == 1 else goal, time_limit)[0]
+        return plan_one(self, start, goal, time_limit)
 
     def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
         """starts, goals: (P, dof)."""

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, clearance_of, plan_by_march, safe_step, step_limit
+from .common import MarchConfig, clearance_of, plan_by_march, plan_one, safe_step, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -67,8 +67,7 @@ class MPPIPlanner:
 
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
         """start, goal: (dof,) unit coordinates."""
-        return self.plan_batch(np.asarray(start)[None] if np.ndim(start) == 1 else start,
-                               np.asarray(goal)[None] if np.ndim(goal) == 1 else goal, time_limit)[0]
+        return plan_one(self, start, goal, time_limit)
 
     def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
         """starts, goals: (P, dof). time_limit: seconds for the whole batch (all advance together)."""
