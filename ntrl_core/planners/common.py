@@ -128,6 +128,12 @@ class MarchConfig:
     #: max(connect_margin, half the sample spacing), which certifies it for an L=1 robot
     connect_samples: int = 32
     connect_margin: float = 2e-3
+    #: march from both ends (T is symmetric, so the same field serves the reverse problem) and
+    #: join the heads when they meet: a local minimum stops a problem only if it traps both ends
+    bidirectional: bool = True
+    #: the reverse problem starts after this many iterations, so that the many problems the
+    #: forward march solves at once cost nothing extra
+    reverse_after: int = 10
     #: clearance below which a rollout / step is penalised or refused
     margin: float = 2e-3
     dtype: torch.dtype = torch.float32
@@ -169,13 +175,23 @@ def march(
     cfg: MarchConfig,
     deadline: float,
     goals_set: bool = False,
-) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    partners: np.ndarray | None = None,
+    dormant: np.ndarray | None = None,
+    wake_after: int = 0,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run the batched loop. starts, goals: (P, dof) float64 (already checked).
 
     step(x (A, dof), g (A, dof), state (tensors (A, ...)), free radius (A,) = clearance / L) -> x_new (A, dof)
     advances the A active problems; ``state`` (e.g. MPPI's mean actions) is compacted with them.
     goals_set: the caller already called cost.set_goals(goals) (saves re-embedding the goals).
-    Returns (paths [P] of (N_p, dof) float64, reached (P,) bool, iterations (P,), seconds (P,)).
+    partners: (P,) int, optional: problem partners[p] solves the same task the other way round;
+    each iteration tries to join the two heads with a certified segment, and a pair ends as soon
+    as either problem reaches its goal or the heads meet.
+    dormant: (P,) bool, optional: these problems join the batch only after ``wake_after``
+    iterations, and only if their partner is still marching. ``state`` covers all P problems.
+    Returns (paths [P] of (N_p, dof) float64, reached (P,) bool, iterations (P,), seconds (P,),
+    met (P,) bool). A reached path ends at its goal; a met path ends at its head, which the
+    certified segment joins to its partner's head.
     """
     t0 = time.perf_counter()
     P, dof = starts.shape
@@ -186,9 +202,18 @@ def march(
     rec_idx: list[Tensor] = []
     rec_x: list[Tensor] = []
     reached = np.zeros(P, dtype=bool)
+    met = np.zeros(P, dtype=bool)
     seconds = np.zeros(P)
     idx = torch.arange(P, device=dev)
+    part = None if partners is None else torch.as_tensor(partners, dtype=torch.long, device=dev)
     x, g = X0.clone(), G
+    sleeping = None
+    if dormant is not None and bool(np.any(dormant)):
+        sleeping = {"idx": idx[torch.as_tensor(dormant, device=dev)], "state": state}
+        awake = torch.as_tensor(~dormant, device=dev)
+        idx, x, g = idx[awake], x[awake], g[awake]
+        state = {k: v[awake] for k, v in state.items()}
+        goals_set = False
     if not goals_set:
         cost.set_goals(g)
     lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
@@ -200,9 +225,11 @@ def march(
             # Try the straight join first: in free space this ends the problem at once.
             done, c = joins_goal(robot, x, g, cfg)
             if bool(done.any()):
-                d_idx = idx[done].cpu().numpy()
-                reached[d_idx] = True
-                seconds[d_idx] = time.perf_counter() - t0
+                reached[idx[done].cpu().numpy()] = True
+            if part is not None:
+                done = done | _meets_partner(robot, x, idx, part, done, cfg, met)
+            if bool(done.any()):
+                seconds[idx[done].cpu().numpy()] = time.perf_counter() - t0
                 keep = ~done
                 idx, x, g = idx[keep], x[keep], g[keep]
                 state = {k: v[keep] for k, v in state.items()}
@@ -212,10 +239,14 @@ def march(
                 cost.set_goals(g)
             if it == cfg.max_iters or time.perf_counter() > deadline:
                 break
+            if sleeping is not None and it >= wake_after:
+                idx, x, g, state, c = _wake(robot, sleeping, idx, x, g, state, c, X0, G, part)
+                sleeping = None
+                cost.set_goals(g)
             x = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
             rec_idx.append(idx)
             rec_x.append(x)
-    seconds[~reached] = time.perf_counter() - t0
+    seconds[~(reached | met)] = time.perf_counter() - t0
     if rec_idx:
         I = torch.cat(rec_idx).cpu().numpy()
         Xs = torch.cat(rec_x).double().cpu().numpy()
@@ -231,7 +262,46 @@ def march(
         if reached[p]:
             path = np.concatenate([path, goals[p][None]], axis=0)
         paths.append(path)
-    return paths, reached, counts, seconds
+    return paths, reached, counts, seconds, met
+
+
+def _wake(robot: Robot, sleeping: dict, idx: Tensor, x: Tensor, g: Tensor, state: dict[str, Tensor],
+          c: Tensor, X0: Tensor, G: Tensor, part: Tensor | None):
+    """Add the sleeping problems whose partner is still active to the batch."""
+    w = sleeping["idx"]
+    if part is not None:
+        active = torch.zeros(len(X0), dtype=torch.bool, device=x.device)
+        active[idx] = True
+        w = w[active[part[w]]]
+    if len(w) == 0:
+        return idx, x, g, state, c
+    full = sleeping["state"]
+    xw = X0[w]
+    cw = clearance_of(robot, xw)
+    state = {k: torch.cat([v, full[k][w]]) for k, v in state.items()}
+    return torch.cat([idx, w]), torch.cat([x, xw]), torch.cat([g, G[w]]), state, torch.cat([c, cw])
+
+
+def _meets_partner(robot: Robot, x: Tensor, idx: Tensor, part: Tensor, done: Tensor,
+                   cfg: MarchConfig, met: np.ndarray) -> Tensor:
+    """(A,) bool: active problems whose pair ends now, because the partner just reached its goal
+    or the two heads join with a certified segment (then both are marked in ``met``)."""
+    pos = torch.full((len(part),), -1, dtype=torch.long, device=x.device)
+    pos[idx] = torch.arange(len(idx), device=x.device)
+    pp = pos[part[idx]]  # the partner's position among the active problems, -1 if asleep
+    partner_done = (pp >= 0) & done[pp.clamp_min(0)]
+    first = (pp >= 0) & (idx < part[idx]) & ~done & ~partner_done
+    hit = torch.zeros_like(done)
+    if bool(first.any()):
+        a = torch.nonzero(first).squeeze(1)
+        b = pp[a]
+        joined, _ = joins_goal(robot, x[a], x[b], cfg)
+        a, b = a[joined], b[joined]
+        hit[a] = True
+        hit[b] = True
+        met[idx[a].cpu().numpy()] = True
+        met[idx[b].cpu().numpy()] = True
+    return partner_done | hit
 
 
 def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: float) -> Tensor:
@@ -282,15 +352,15 @@ def plan_by_march(
             results[p] = error_result(name, e, S[p], t0)
     if ok:
         try:
-            state, goals_set = init_state(S[ok], G[ok])
-            paths, reached, iters, _ = march(robot, cost, S[ok], G[ok], step, state, cfg, t0 + limit,
-                                             goals_set=goals_set)
+            paths, reached, iters, how = _march_ok(robot, cost, S[ok], G[ok], step, init_state, cfg,
+                                                   t0 + limit)
         except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
             return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, name,
                                     error=f"planner failed: {e}") for p, r in enumerate(results)]
         march_time = time.perf_counter() - t0
         for j, p in enumerate(ok):
-            info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors)}
+            info = {"iterations": int(iters[j]), "reached": bool(reached[j]), "batch_size": len(errors),
+                    "direction": how[j]}
             if not reached[j]:
                 why = "time limit" if iters[j] < cfg.max_iters else "max iterations"
                 results[p] = PlanResult(False, paths[j], march_time / len(errors), name,
@@ -305,3 +375,39 @@ def plan_by_march(
         r.planning_time_s = total / len(results)
         out.append(r)
     return out
+
+
+def _march_ok(robot: Robot, cost: CostToGo, S: np.ndarray, G: np.ndarray, step: StepFn, init_state,
+              cfg: MarchConfig, deadline: float) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[str]]:
+    """March the checked problems S, G: (P, dof), one way or both. -> (paths [P], reached (P,),
+    iterations (P,), how [P]: "forward", "backward", "met" or "none"); a reached path runs from
+    S[p] to G[p]."""
+    P = len(S)
+    if not cfg.bidirectional:
+        state, goals_set = init_state(S, G)
+        paths, reached, iters, _, _ = march(robot, cost, S, G, step, state, cfg, deadline, goals_set=goals_set)
+        return paths, reached, iters, ["forward" if r else "none" for r in reached]
+    # problems P..2P-1 run from the goals back to the starts
+    S2, G2 = np.concatenate([S, G]), np.concatenate([G, S])
+    partners = np.concatenate([np.arange(P, 2 * P), np.arange(P)])
+    dormant = np.arange(2 * P) >= P if cfg.reverse_after > 0 else None
+    state, goals_set = init_state(S2, G2)
+    paths2, reached2, iters2, _, met = march(robot, cost, S2, G2, step, state, cfg, deadline,
+                                             goals_set=goals_set, partners=partners, dormant=dormant,
+                                             wake_after=cfg.reverse_after)
+    paths, how = [], []
+    reached, iters = np.zeros(P, dtype=bool), np.maximum(iters2[:P], iters2[P:])
+    for p in range(P):
+        fwd, bwd = paths2[p], paths2[P + p]
+        if reached2[p]:
+            path, h = fwd, "forward"
+        elif reached2[P + p]:
+            path, h = bwd[::-1].copy(), "backward"
+        elif met[p]:
+            path, h = np.concatenate([fwd, bwd[::-1]]), "met"
+        else:
+            path, h = fwd, "none"
+        reached[p] = h != "none"
+        paths.append(path)
+        how.append(h)
+    return paths, reached, iters, how

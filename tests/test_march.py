@@ -1,0 +1,119 @@
+"""The batched march from both ends: a problem the forward march cannot solve is solved
+backwards, heads that meet are joined, and the reverse problems start late enough that the
+easy problems never pay for them."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ntrl_core.planners import EuclideanCostToGo, MarchConfig
+from ntrl_core.planners.common import plan_by_march
+from ntrl_core.robot import PointRobot
+from ntrl_core.scene.base import Scene
+from ntrl_core.validate import validate_path
+
+
+def free_robot() -> PointRobot:
+    return PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5]))
+
+
+class Stepper:
+    """Moves each problem 0.05 towards its goal unless its state says it is frozen; records the
+    batch sizes it was called with."""
+
+    def __init__(self) -> None:
+        self.sizes: list[int] = []
+
+    def init(self, frozen_forward: bool, P: int):
+        """init_state for plan_by_march; problems 0..P-1 are the forward ones."""
+
+        def init_state(S: np.ndarray, G: np.ndarray):
+            frozen = torch.zeros(len(S), dtype=torch.bool)
+            if frozen_forward:
+                frozen[:P] = True
+            return {"frozen": frozen}, False
+
+        return init_state
+
+    def __call__(self, x, g, state, free):
+        self.sizes.append(len(x))
+        d = g - x
+        u = 0.05 * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return torch.where(state["frozen"][:, None], x, x + u)
+
+
+def run(start, goal, cfg: MarchConfig, stepper: Stepper, frozen_forward: bool):
+    rob = free_robot()
+    init = stepper.init(frozen_forward, len(np.atleast_2d(start)))
+    return plan_by_march("test", rob, EuclideanCostToGo(2), np.atleast_2d(start), np.atleast_2d(goal),
+                         5.0, stepper, init, cfg, None)
+
+
+def test_reverse_march_solves_what_the_forward_one_cannot() -> None:
+    s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
+    cfg = MarchConfig(max_iters=60, connect_radius=0.1, reverse_after=5)
+    (r,) = run(s, g, cfg, Stepper(), frozen_forward=True)
+    assert r.success and r.info["direction"] == "backward"
+    np.testing.assert_allclose(r.path[0], s)
+    np.testing.assert_allclose(r.path[-1], g)
+    assert validate_path(free_robot(), r.path).valid
+    # one-way, the frozen forward march never gets there
+    cfg.bidirectional = False
+    (r1,) = run(s, g, cfg, Stepper(), frozen_forward=True)
+    assert not r1.success and "max iterations" in r1.error
+
+
+def test_heads_that_meet_are_joined() -> None:
+    s, g = np.array([-0.4, 0.1]), np.array([0.4, -0.1])
+    cfg = MarchConfig(max_iters=60, connect_radius=0.1, reverse_after=0)
+    st = Stepper()
+    (r,) = run(s, g, cfg, st, frozen_forward=False)
+    assert r.success and r.info["direction"] == "met"
+    np.testing.assert_allclose(r.path[0], s)
+    np.testing.assert_allclose(r.path[-1], g)
+    assert validate_path(free_robot(), r.path).valid
+    # both ends moved: about half the iterations a one-way march needs
+    assert r.info["iterations"] < 0.6 * (np.linalg.norm(g - s) / 0.05)
+    # the path is ordered: distance to the start grows along it
+    d = np.linalg.norm(r.path - s, axis=1)
+    assert np.all(np.diff(d) > 0)
+
+
+def test_reverse_problems_wait_for_their_turn() -> None:
+    # three problems: two are solved in a few steps, one only backwards
+    S = np.array([[-0.4, 0.0], [-0.1, 0.2], [0.0, -0.3]])
+    G = np.array([[0.4, 0.0], [0.05, 0.2], [0.1, -0.3]])
+    cfg = MarchConfig(max_iters=80, connect_radius=0.06, reverse_after=6)
+    st = Stepper()
+    rob = free_robot()
+
+    def init_state(S2: np.ndarray, G2: np.ndarray):
+        frozen = torch.zeros(len(S2), dtype=torch.bool)
+        frozen[0] = True  # the first problem's forward march is stuck
+        return {"frozen": frozen}, False
+
+    res = plan_by_march("test", rob, EuclideanCostToGo(2), S, G, 5.0, st, init_state, cfg, None)
+    assert [r.success for r in res] == [True, True, True]
+    assert [r.info["direction"] for r in res] == ["backward", "forward", "forward"]
+    # before the wake only the three forward problems step; after it, only the stuck pair's
+    # reverse joins (the solved problems' partners never start)
+    assert max(st.sizes[:6]) == 3
+    assert max(st.sizes[6:]) == 2
+    for s, g, r in zip(S, G, res):
+        np.testing.assert_allclose(r.path[0], s)
+        np.testing.assert_allclose(r.path[-1], g)
+        assert validate_path(rob, r.path).valid
+
+
+def test_failure_reports_the_forward_path() -> None:
+    s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
+    cfg = MarchConfig(max_iters=20, connect_radius=0.01, reverse_after=0)
+    st = Stepper()
+
+    def init_state(S2, G2):
+        return {"frozen": torch.ones(len(S2), dtype=torch.bool)}, False
+
+    (r,) = plan_by_march("test", free_robot(), EuclideanCostToGo(2), s[None], g[None], 5.0, st,
+                         init_state, cfg, None)
+    assert not r.success and r.info["direction"] == "none"
+    np.testing.assert_allclose(r.path[0], s)
