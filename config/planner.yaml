@@ -20,6 +20,11 @@ ntrl_planner:
     # Voxel edge (m) and change threshold of the obstacles subscription's accumulator.
     voxel: 0.02
     change_threshold: 0.05
+    # Plan around obstacle clouds on top of the trained scene: the request's cloud, else the
+    # latest from the obstacles topic (start, goal and path are checked against it too).
+    use_obstacles: true
+    # Radius (m) of the ball around each obstacle point; 0 = the voxel edge.
+    obstacle_radius: 0.0
     # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
     bag_dir: ''
     # Seconds per bag file: a killed node loses at most the open file.

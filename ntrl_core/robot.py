@@ -83,6 +83,17 @@ class PointRobot:
     def exact_clearance(self, q: np.ndarray) -> np.ndarray:
         return self.scene.exact_clearance(q) - self.radius / self.scene.scale
 
+    def with_obstacles(self, points: np.ndarray, radius: float | None = None) -> PointRobot:
+        """The same robot in its scene plus obstacle points (N, dof), scene units, each a ball of
+        ``radius`` (None: half the median spacing). Bounds and unit coordinates are unchanged, so
+        a field trained on the scene still applies; the planners then avoid the points too."""
+        from .scene.cloud import PointCloud
+
+        s = self.scene
+        live = Scene(s.dim, s.lower, s.upper, obstacles=[*s.obstacles, PointCloud(points, radius)],
+                     kind=s.kind, name=s.name)
+        return PointRobot(live, self.radius)
+
     def is_free(self, q: np.ndarray) -> np.ndarray:
         """(N, dof) -> (N,) bool, exact; the sampling planners' fast validity check."""
         if self.radius == 0:

@@ -91,8 +91,10 @@ class Run:
                 ctx = self.model.encode_cloud(cloud)
         return FieldCostToGo(self.model, ctx)
 
-    def planner(self, name: str = "mppi") -> Planner:
-        return make_planner(name, self.robot, self.speed, self.cost_to_go())
+    def planner(self, name: str = "mppi", robot=None) -> Planner:
+        """A planner over the trained field. robot: another robot with the same joints and bounds
+        (e.g. ``run.robot.with_obstacles(points)``) to plan and check against; default run.robot."""
+        return make_planner(name, robot if robot is not None else self.robot, self.speed, self.cost_to_go())
 
 
 def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:

@@ -3,7 +3,8 @@
 Needs a sourced ROS 2 Jazzy workspace with ntrl_msgs built; nothing else in ntrl imports this
 module, so the package stays importable without ROS. Parameters (``ntrl_planner: ros__parameters:``):
 run_dir (required), default_planner, default_planning_time, max_velocity (double[] or one value),
-max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, watch_run_s (seconds
+max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, use_obstacles,
+obstacle_radius (0 = voxel), watch_run_s (seconds
 between checks whether run_dir, e.g. the trainer's ``latest`` link, points to a new run; 0 = never),
 bag_dir ('' = no bag), bag_split_s (documented in config/planner.yaml).
 Service ``~/plan`` (ntrl_msgs/srv/PlanPath); publishes ``~/plan_events``, ``~/path`` (ntrl_msgs/msg/PlanEvent)
@@ -48,6 +49,7 @@ class PlannerNode(Node):
         p = {
             "run_dir": "", "default_planner": "fallback", "default_planning_time": 5.0, "max_velocity": [0.5],
             "max_acceleration": 0.0, "frame_id": "world", "voxel": 0.02, "change_threshold": 0.05,
+            "use_obstacles": True, "obstacle_radius": 0.0,
             "watch_run_s": 2.0, "bag_dir": "", "bag_split_s": 5.0,
         }
         for k, v in p.items():
@@ -57,7 +59,9 @@ class PlannerNode(Node):
         cfg = PlanServiceConfig(default_planner=g["default_planner"],
                                 default_planning_time=float(g["default_planning_time"]),
                                 max_velocity=vel[0] if len(vel) == 1 else tuple(vel),
-                                max_acceleration=float(g["max_acceleration"]) or None, frame_id=g["frame_id"])
+                                max_acceleration=float(g["max_acceleration"]) or None, frame_id=g["frame_id"],
+                                use_obstacles=bool(g["use_obstacles"]), obstacle_voxel=float(g["voxel"]),
+                                obstacle_radius=float(g["obstacle_radius"]) or None)
         self._Run = Run
         self._serialize = serialize_message
         self.run_dir = str(g["run_dir"])
@@ -134,6 +138,7 @@ class PlannerNode(Node):
             if self.cloud.replace(pointcloud2_to_xyz(msg)):
                 self.get_logger().info(f"scene changed: {self.cloud.change():.1%} of voxels")
                 self.cloud.accept()
+                self.service.set_obstacles(self.cloud.points())  # requests without a cloud plan around it
         except ValueError as e:
             self.get_logger().warning(f"bad obstacle cloud: {e}")
 

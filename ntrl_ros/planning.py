@@ -22,7 +22,7 @@ from ntrl_core.planners.base import Planner
 from ntrl_core.run import PLANNERS
 from ntrl_core.validate import validate_path
 
-from .conversions import duration_msg, joint_positions, pointcloud2_to_xyz
+from .conversions import crop_to_bounds, duration_msg, joint_positions, pointcloud2_to_xyz, voxel_downsample
 from .interfaces import MsgFactory
 
 RESPONSE_TYPE = "ntrl_msgs/srv/PlanPath_Response"
@@ -82,6 +82,14 @@ class PlanServiceConfig:
     #: smallest time between trajectory points, seconds (keeps time_from_start strictly increasing)
     min_segment_time: float = 1e-3
     frame_id: str = ""
+    #: plan around obstacle clouds (the request's, else the latest given to set_obstacles) on
+    #: top of the trained scene; False: clouds are only passed to on_obstacles
+    use_obstacles: bool = True
+    #: the cloud is cropped to the bounds and voxel-filtered at this size (scene units; 0 = off)
+    obstacle_voxel: float = 0.02
+    #: each point is a ball of this radius (scene units); None: the voxel size, so that the balls
+    #: of neighbouring voxels overlap and a surface seen by a sensor stays closed
+    obstacle_radius: float | None = None
 
 
 def time_parameterize(path: np.ndarray, max_velocity: np.ndarray | float,
@@ -130,6 +138,12 @@ class PlanService:
     later with ``set_source`` (e.g. when training finishes). ``robot`` defaults to ``run.robot``.
     Planners are built once per name and cached. ``on_obstacles(points (N, 3))`` is called with
     every non-empty request cloud; ``last_obstacles`` keeps the latest.
+
+    Obstacle clouds (``config.use_obstacles``): a request's cloud, or when it has none the latest
+    one given to ``set_obstacles``, is added to the trained scene for that request: start and
+    goal are checked against it, the planners avoid it (the learned field still guides them) and
+    the path is validated against it. This needs a robot with ``with_obstacles`` (point robots)
+    and a Run as the source; a planner factory's planners only have their paths checked.
     """
 
     def __init__(self, source: Any = None, robot: Any = None, config: PlanServiceConfig | None = None,
@@ -143,7 +157,10 @@ class PlanService:
         self._lock = threading.Lock()  # planners and their caches are not re-entrant
         self._cache: dict[str, Planner] = {}
         self._make: PlannerSource | None = None
+        self._run: Any = None
         self.robot = None
+        self._latest: np.ndarray | None = None  # set_obstacles, scene units
+        self._live: dict[str, Any] = {}  # the last obstacle cloud's robot and planners
         #: seconds the last handle() took, request in -> response out (for PlanEvent.latency)
         self.last_latency = 0.0
         self.set_source(source, robot)
@@ -152,16 +169,28 @@ class PlanService:
         """Swap the run or planner factory (drops cached planners)."""
         with self._lock:
             self._cache.clear()
+            self._live = {}
+            self._run = None
             if source is None:
                 self._make, self.robot = None, robot
             elif hasattr(source, "planner") and hasattr(source, "robot"):  # an ntrl_core Run
                 self._make, self.robot = source.planner, robot if robot is not None else source.robot
+                self._run = source
             elif callable(source):
                 if robot is None:
                     raise ValueError("a planner factory needs the robot it plans for")
                 self._make, self.robot = source, robot
             else:
                 raise TypeError(f"source must be a Run, a callable name -> Planner or None, not {type(source)}")
+
+    def set_obstacles(self, points: np.ndarray | None) -> None:
+        """The latest obstacle cloud (N, dof), scene units (None or empty: none), used by
+        requests that carry no cloud of their own."""
+        pts = None if points is None else np.asarray(points, dtype=np.float64)
+        if pts is not None and (pts.ndim != 2 or len(pts) == 0):
+            pts = None
+        with self._lock:
+            self._latest = pts
 
     # --- the service ---------------------------------------------------------------------
 
@@ -244,6 +273,7 @@ class PlanService:
                           f"goal {np.round(goal, 6).tolist()} is in collision (clearance {float(clear[1]):.3g})")
 
         cloud = getattr(req, "obstacles", None)
+        pts = self._latest
         if cloud is not None and int(getattr(cloud, "width", 0)) * int(getattr(cloud, "height", 0)) > 0:
             try:
                 pts = pointcloud2_to_xyz(cloud)
@@ -252,8 +282,15 @@ class PlanService:
             self.last_obstacles = pts
             if self.on_obstacles is not None:
                 self.on_obstacles(pts)
+        robot, planner, n_obst = self._with_obstacles(pts, name)
+        if n_obst:
+            clear = robot.exact_clearance(np.stack([us, ug]))
+            for c, q, what, code in ((clear[0], start, "start", ErrorCode.START_STATE_IN_COLLISION),
+                                     (clear[1], goal, "goal", ErrorCode.GOAL_IN_COLLISION)):
+                if not float(c) > cfg.min_clearance:
+                    raise _Reject(code, f"{what} {np.round(q, 6).tolist()} is in collision with the obstacle "
+                                        f"cloud ({n_obst} points; clearance {float(c) * robot.scale:.3g})")
 
-        planner = self._planner(name)
         t_plan = time.perf_counter()
         result = planner.plan(us, ug, limit * cfg.planner_time_fraction)
         elapsed = time.perf_counter() - t_plan
@@ -283,7 +320,46 @@ class PlanService:
         q = _dedupe(q)
         times = time_parameterize(q, cfg.max_velocity, cfg.max_acceleration, cfg.min_segment_time)
         msg = f"ok: {len(q)} waypoints, {times[-1]:.3g} s, min clearance {v.min_clearance * robot.scale:.3g}"
+        if n_obst:
+            msg += f", around {n_obst} obstacle points"
         return dict(base, error_code=ErrorCode.SUCCESS, message=msg, trajectory=self._trajectory(q, times))
+
+    def _with_obstacles(self, pts: np.ndarray | None, name: str) -> tuple[Any, Planner, int]:
+        """(robot, planner, number of obstacle points) for a request with cloud ``pts`` (N, 3),
+        scene units, or None. The robot and planners of the last cloud are kept for the next
+        request with the same cloud (a node's latest cloud changes far less often than requests)."""
+        cfg = self.config
+        base = self.robot
+        if pts is None or not cfg.use_obstacles or not hasattr(base, "with_obstacles"):
+            return base, self._planner(name), 0
+        if pts.ndim != 2 or pts.shape[1] < base.dof:
+            raise _Reject(ErrorCode.INVALID_OBSTACLES, f"obstacles: need (N, {base.dof}) points, got {pts.shape}")
+        if self._live.get("source") is not pts:
+            q = np.zeros((len(pts), 3))
+            q[:, : base.dof] = pts[:, : base.dof]  # a planar robot ignores z
+            q = q[np.all(np.isfinite(q), axis=1)]
+            q = q[crop_to_bounds(q[:, : base.dof], base.from_unit(base.lower), base.from_unit(base.upper),
+                                 mask=True)]
+            if cfg.obstacle_voxel > 0 and len(q):
+                q = voxel_downsample(q, cfg.obstacle_voxel)
+            q = q[:, : base.dof]
+            radius = cfg.obstacle_radius if cfg.obstacle_radius is not None else (cfg.obstacle_voxel or None)
+            robot = base.with_obstacles(q, radius) if len(q) else base
+            self._live = {"source": pts, "robot": robot, "n": len(q), "planners": {}}
+        live = self._live
+        if live["n"] == 0:
+            return base, self._planner(name), 0
+        planner = live["planners"].get(name)
+        if planner is None:
+            if self._run is not None:
+                try:
+                    planner = self._run.planner(name, robot=live["robot"])
+                except ValueError as e:
+                    raise _Reject(ErrorCode.NO_MODEL, str(e)) from None
+            else:  # a factory plans in its own scene; the path is still checked against the cloud
+                planner = self._planner(name)
+            live["planners"][name] = planner
+        return live["robot"], planner, live["n"]
 
     def _planner(self, name: str) -> Planner:
         p = self._cache.get(name)

@@ -151,6 +151,65 @@ def test_obstacles(run):
     assert len(seen) == 1
 
 
+def _curtain() -> np.ndarray:
+    """Obstacle points extending the wall up to the ceiling for y < 1.3, 2 cm apart: the only
+    way over is now at y > 1.3."""
+    y, z = np.meshgrid(np.arange(0.0, 1.3, 0.02), np.arange(1.3, 2.0, 0.02), indexing="ij")
+    return np.stack([np.full(y.size, 1.0), y.ravel(), z.ravel()], axis=1)
+
+
+def _path(resp) -> np.ndarray:
+    return np.array([list(pt.positions) for pt in resp.trajectory.points])
+
+
+def _valid_around(run, resp, pts) -> bool:
+    live = run.robot.with_obstacles(pts, 0.02)
+    return validate_path(live, live.to_unit(_path(resp))).valid
+
+
+@pytest.mark.parametrize("planner", ["rrtconnect", "fallback"])
+def test_plans_around_the_request_cloud(run, planner):
+    pts = _curtain()
+    svc = PlanService(run)
+    plain = svc.handle(_req(planner=planner, allowed_planning_time=10.0))
+    assert plain.error_code == ErrorCode.SUCCESS
+    assert not _valid_around(run, plain, pts)  # the plain scene's path crosses the curtain
+    cloud = xyz_to_pointcloud2(pts, "world")
+    resp = svc.handle(_req(planner=planner, allowed_planning_time=10.0, obstacles=cloud))
+    assert resp.error_code == ErrorCode.SUCCESS, resp.message
+    assert "obstacle points" in resp.message
+    assert _valid_around(run, resp, pts)
+    q = _path(resp)
+    assert np.any(q[:, 1] > 1.3) and np.any(q[:, 2] > 1.4)  # over the wall, round the curtain's edge
+    assert validate_path(run.robot, run.robot.to_unit(q)).valid
+
+
+def test_latest_cloud_serves_requests_without_one(run):
+    pts = _curtain()
+    svc = PlanService(run)
+    svc.set_obstacles(pts)
+    resp = svc.handle(_req(allowed_planning_time=10.0))
+    assert resp.error_code == ErrorCode.SUCCESS and _valid_around(run, resp, pts)
+    # start inside the cloud
+    resp = svc.handle(_req(start=[1.0, 0.5, 1.7]))
+    assert resp.error_code == ErrorCode.START_STATE_IN_COLLISION and "obstacle cloud" in resp.message
+    resp = svc.handle(_req(goal=[1.0, 0.5, 1.7]))
+    assert resp.error_code == ErrorCode.GOAL_IN_COLLISION and "obstacle cloud" in resp.message
+    svc.set_obstacles(None)
+    assert svc.handle(_req(start=[1.0, 0.5, 1.7])).error_code == ErrorCode.SUCCESS
+    # off: clouds are ignored for planning
+    off = PlanService(run, config=PlanServiceConfig(use_obstacles=False))
+    off.set_obstacles(pts)
+    assert off.handle(_req(start=[1.0, 0.5, 1.7])).error_code == ErrorCode.SUCCESS
+
+
+def test_cloud_outside_the_bounds_changes_nothing(run):
+    svc = PlanService(run)
+    far = xyz_to_pointcloud2(np.array([[5.0, 5.0, 5.0], [-1.0, 0.5, 0.5]]), "world")
+    resp = svc.handle(_req(obstacles=far))
+    assert resp.error_code == ErrorCode.SUCCESS and "obstacle points" not in resp.message
+
+
 class FakePlanner:
     def __init__(self, fn):
         self.name = "fake"

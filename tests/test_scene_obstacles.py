@@ -336,3 +336,24 @@ def test_is_free_agrees_with_the_sign_of_the_exact_clearance():
         c = scene.exact_clearance(u)
         away = np.abs(c) > 1e-9  # the boundary itself is measure zero
         assert np.array_equal(scene.is_free(u)[away], (c > 0)[away]), name
+
+
+def test_robot_with_obstacles_adds_points_and_keeps_the_unit_box():
+    from ntrl_core.robot import PointRobot
+
+    scene = Scene(3, [0, 0, 0], [2, 2, 2], obstacles=[Boxes(np.array([[1.0, 1.0, 0.5]]), np.array([[0.4, 0.4, 1.0]]))])
+    rob = PointRobot(scene)
+    pts = np.array([[0.5, 0.5, 1.5], [1.5, 1.5, 1.5]])
+    live = rob.with_obstacles(pts, radius=0.1)
+    np.testing.assert_allclose(live.lower, rob.lower)
+    np.testing.assert_allclose(live.upper, rob.upper)
+    assert live.scale == rob.scale and live.joint_names == rob.joint_names
+    q = rob.to_unit(np.array([[0.5, 0.5, 1.55], [1.0, 1.0, 0.5], [0.2, 1.8, 0.2]]))
+    c0, c1 = rob.exact_clearance(q), live.exact_clearance(q)
+    # near a point: its ball (0.05 from the centre, radius 0.1) is 0.05 inside, in unit lengths
+    assert c1[0] == pytest.approx(-0.05 / rob.scale, abs=1e-9) and c0[0] > 0
+    assert c1[1] == pytest.approx(c0[1])  # inside the box: the box decides
+    assert c1[2] == pytest.approx(c0[2])  # far from both points: unchanged
+    ct = live.clearance(torch.as_tensor(q)).numpy()
+    np.testing.assert_allclose(ct, c1, atol=1e-9)
+    assert len(rob.scene.obstacles) == 1  # the original robot is untouched
