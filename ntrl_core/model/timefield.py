@@ -170,6 +170,10 @@ class FieldCostToGo:
         self.goals = goals.detach().float()
         self.fg = self.model.embed(self.goals, self.ctx)
 
+    def keep_goals(self, keep: Tensor) -> None:
+        """Keep the goals where keep (P,) is True, in order, without embedding them again."""
+        self.goals, self.fg = self.goals[keep], self.fg[keep]
+
     @torch.inference_mode()
     def time(self, x: Tensor) -> Tensor:
         p, k, d = x.shape

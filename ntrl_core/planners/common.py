@@ -213,7 +213,8 @@ def march(
         awake = torch.as_tensor(~dormant, device=dev)
         idx, x, g = idx[awake], x[awake], g[awake]
         state = {k: v[awake] for k, v in state.items()}
-        goals_set = False
+        if goals_set:
+            _keep_goals(cost, awake, g)
     if not goals_set:
         cost.set_goals(g)
     lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
@@ -226,7 +227,7 @@ def march(
             done, c = joins_goal(robot, x, g, cfg)
             if bool(done.any()):
                 reached[idx[done].cpu().numpy()] = True
-            if part is not None:
+            if part is not None and sleeping is None:  # pairs march together only once awake
                 done = done | _meets_partner(robot, x, idx, part, done, cfg, met)
             if bool(done.any()):
                 seconds[idx[done].cpu().numpy()] = time.perf_counter() - t0
@@ -236,7 +237,7 @@ def march(
                 c = c[keep]
                 if len(idx) == 0:
                     break
-                cost.set_goals(g)
+                _keep_goals(cost, keep, g)
             if it == cfg.max_iters or time.perf_counter() > deadline:
                 break
             if sleeping is not None and it >= wake_after:
@@ -263,6 +264,16 @@ def march(
             path = np.concatenate([path, goals[p][None]], axis=0)
         paths.append(path)
     return paths, reached, counts, seconds, met
+
+
+def _keep_goals(cost: CostToGo, keep: Tensor, g: Tensor) -> None:
+    """Drop the goals of finished problems: keep (A,) bool; g: the kept goals. Costs that can
+    select among their goals' embeddings (``keep_goals``) avoid embedding them again."""
+    fn = getattr(cost, "keep_goals", None)
+    if fn is not None:
+        fn(keep)
+    else:
+        cost.set_goals(g)
 
 
 def _wake(robot: Robot, sleeping: dict, idx: Tensor, x: Tensor, g: Tensor, state: dict[str, Tensor],

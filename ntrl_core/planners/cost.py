@@ -38,6 +38,11 @@ class EuclideanCostToGo:
     def set_goals(self, goals: Tensor) -> None:
         self.goals = goals.detach()
 
+    def keep_goals(self, keep: Tensor) -> None:
+        """Keep the goals where keep (P,) is True (planners call it as problems finish)."""
+        assert self.goals is not None, "set_goals first"
+        self.goals = self.goals[keep]
+
     def time(self, x: Tensor) -> Tensor:
         assert self.goals is not None, "set_goals first"
         return (x - self.goals[:, None, :]).norm(dim=-1) / self.speed
