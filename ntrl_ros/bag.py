@@ -58,6 +58,17 @@ def stamp_ns(stamp: Any) -> int:
     return int(round(float(stamp) * 1e9))
 
 
+def new_bag_path(bag_dir: str | Path, node: str) -> Path:
+    """bag_dir/<node>_<date>_<time>, with _1, _2, ... when a node started in the same second
+    (a respawn, a second instance) already took that name: RunBag refuses an existing bag."""
+    stem = Path(bag_dir) / time.strftime(f"{node}_%Y%m%d_%H%M%S")
+    path, i = stem, 0
+    while path.exists():
+        i += 1
+        path = stem.with_name(f"{stem.name}_{i}")
+    return path
+
+
 class RunBag:
     """A segmented rosbag2 directory in MCAP storage; thread-safe.
 

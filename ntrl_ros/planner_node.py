@@ -7,16 +7,16 @@ max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, use
 obstacle_radius (0 = voxel), watch_run_s (seconds
 between checks whether run_dir, e.g. the trainer's ``latest`` link, points to a new run; 0 = never),
 bag_dir ('' = no bag), bag_split_s (documented in config/planner.yaml).
-Service ``~/plan`` (ntrl_msgs/srv/PlanPath); publishes ``~/plan_events``, ``~/path`` (ntrl_msgs/msg/PlanEvent)
-and ``path`` (nav_msgs/msg/Path of each successful trajectory, for RViz); subscribes ``obstacles``
-(sensor_msgs/msg/PointCloud2) into a CloudAccumulator. Events and paths go to a RunBag too.
+Service ``~/plan`` (ntrl_msgs/srv/PlanPath); publishes ``~/plan_events`` (ntrl_msgs/msg/PlanEvent)
+and ``~/path`` (nav_msgs/msg/Path of each successful trajectory, for RViz); subscribes ``obstacles``
+(sensor_msgs/msg/PointCloud2) into a CloudAccumulator whose cloud requests without their own
+are planned around. Events and paths go to a RunBag too.
 Without rclpy ``main()`` prints one line and exits 1; the module itself imports without ROS.
 """
 from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 try:  # guarded: the package must import (and main() explain itself) without ROS
     import rclpy
@@ -25,7 +25,7 @@ except ImportError:  # pragma: no cover - exercised on machines without ROS
     rclpy = None
     Node = object
 
-from .bag import EVENTS, PATH, RunBag, stamp_ns, trajectory_to_path
+from .bag import EVENTS, PATH, RunBag, new_bag_path, stamp_ns, trajectory_to_path
 from .conversions import CloudAccumulator, pointcloud2_to_xyz
 from .interfaces import MsgFactory
 from .planning import ErrorCode, PlanService, PlanServiceConfig
@@ -76,7 +76,7 @@ class PlannerNode(Node):
             self.get_logger().warning("no run_dir parameter: every request will get NO_MODEL")
         self.bag = None
         if g["bag_dir"]:
-            path = Path(g["bag_dir"]) / time.strftime(f"{NODE}_%Y%m%d_%H%M%S")
+            path = new_bag_path(g["bag_dir"], NODE)
             self.bag = RunBag(path, split_s=float(g["bag_split_s"]))
             self.bag.write_parameters(g)
             self.get_logger().info(f"logging to bag {path}")
@@ -116,7 +116,7 @@ class PlannerNode(Node):
         response = self.service.handle(request, response)
         ok = response.error_code == ErrorCode.SUCCESS
         (self.get_logger().info if ok else self.get_logger().warning)(
-            f"plan {response.planner or request.planner or '-'}: code {response.error_code} in "
+            f"plan {response.planner or getattr(request, 'planner', '') or '-'}: code {response.error_code} in "
             f"{self.service.last_latency * 1e3:.1f} ms: {response.message}")
         try:
             ev = self.service.event(request, response, stamp, self.service.last_latency)

@@ -390,6 +390,7 @@ class PlanService:
         f = self.factory
         cloud = getattr(request, "obstacles", None)
         n_obst = int(getattr(cloud, "width", 0)) * int(getattr(cloud, "height", 0)) if cloud is not None else 0
+        n_obst = min(max(n_obst, 0), 2**32 - 1)  # uint32 field; a malformed cloud may claim more
         return f.new(EVENT_TYPE, stamp=time_msg(stamp, f), latency=float(latency), start=request.start,
                      goal=request.goal, requested_planner=str(request.planner),
                      allowed_planning_time=float(request.allowed_planning_time), obstacle_points=n_obst,

@@ -12,7 +12,6 @@ Subscribes ``cloud_topic`` (sensor_msgs/msg/PointCloud2); publishes ``training_s
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 try:  # guarded: the package must import (and this module's main() explain itself) without ROS
     import rclpy
@@ -21,7 +20,7 @@ except ImportError:  # pragma: no cover - exercised on machines without ROS
     rclpy = None
     Node = object
 
-from .bag import STATUS, RunBag, stamp_ns
+from .bag import STATUS, RunBag, new_bag_path, stamp_ns
 from .conversions import StaticTransform, pointcloud2_to_xyz
 from .interfaces import MsgFactory
 from .spin import spin
@@ -66,7 +65,7 @@ class TrainerNode(Node):
             raise ValueError(f"qos must be 'sensor_data' or 'reliable', got {g['qos']!r}")
         self.bag = None
         if g["bag_dir"]:
-            path = Path(g["bag_dir"]) / time.strftime(f"{NODE}_%Y%m%d_%H%M%S")
+            path = new_bag_path(g["bag_dir"], NODE)
             self.bag = RunBag(path, split_s=float(g["bag_split_s"]), cloud_every=int(g["bag_cloud_every"]))
             self.bag.write_parameters(g)
             self.get_logger().info(f"logging to bag {path}")
