@@ -25,6 +25,9 @@ ntrl_planner:
     use_obstacles: true
     # Radius (m) of the ball around each obstacle point; 0 = the voxel edge.
     obstacle_radius: 0.0
+    # torch.compile the field when a run loads (15-30 s per load on a 2-core CPU, during which
+    # requests wait); then each MPPI iteration's model call is about 1.3-1.9x faster.
+    compile: false
     # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
     bag_dir: ''
     # Seconds per bag file: a killed node loses at most the open file.

@@ -62,14 +62,18 @@ def default_eval_goals(robot: Robot, count: int = 3, seed: int = 7) -> np.ndarra
 
 
 def summarise(results: Sequence[PlanResult]) -> dict:
-    """Success rate, median and mean time, mean length of the successes, who solved what."""
+    """Success rate, median and mean time, mean length of the successes, who solved what and, for
+    the field planners, from which end (forward, backward, or the two heads met)."""
     n = len(results)
     ok = [r for r in results if r.success]
     times = [r.planning_time_s for r in results]
     by: dict[str, int] = {}
+    ends: dict[str, int] = {}
     for r in ok:
         by[r.planner] = by.get(r.planner, 0) + 1
-    return {
+        if "direction" in r.info:
+            ends[r.info["direction"]] = ends.get(r.info["direction"], 0) + 1
+    out = {
         "problems": n,
         "success_rate": len(ok) / n if n else 0.0,
         "median_time_s": statistics.median(times) if times else float("nan"),
@@ -77,6 +81,9 @@ def summarise(results: Sequence[PlanResult]) -> dict:
         "mean_length": statistics.fmean([r.length for r in ok]) if ok else float("nan"),
         "solved_by": by,
     }
+    if ends:
+        out["solved_from"] = ends
+    return out
 
 
 def run_problems(planner: Planner, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None,

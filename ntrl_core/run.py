@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import yaml
+from torch import Tensor
 
 from .checkpoint import load_checkpoint
 from .config import RunConfig
@@ -61,6 +63,8 @@ class Run:
     speed: SpeedField
     model: TimeField
     config: RunConfig
+    #: the embedding the planners' cost-to-go uses (model.embed unless compile_inference ran)
+    embed: Callable[[Tensor, Tensor | None], Tensor] | None = None
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
@@ -89,7 +93,23 @@ class Run:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
             with torch.no_grad():
                 ctx = self.model.encode_cloud(cloud)
-        return FieldCostToGo(self.model, ctx)
+        return FieldCostToGo(self.model, ctx, embed=self.embed)
+
+    def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 100, 200)) -> float:
+        """torch.compile the embedding the planners call, and compile it now for batches of
+        ``sizes`` points (one goal, both ends, an MPPI iteration one way and both ways), so that
+        no request pays for it. Returns the seconds it took. Planners made afterwards use it;
+        for a long-lived planner (a service) it takes about 1.3-1.9x off each model call."""
+        import time
+
+        t0 = time.perf_counter()
+        fn = torch.compile(self.model.embed, dynamic=True)
+        ctx = self.cost_to_go().ctx
+        with torch.inference_mode():
+            for n in sizes:
+                fn(torch.zeros(n, self.model.dof), ctx)
+        self.embed = fn
+        return time.perf_counter() - t0
 
     def planner(self, name: str = "mppi", robot=None) -> Planner:
         """A planner over the trained field. robot: another robot with the same joints and bounds

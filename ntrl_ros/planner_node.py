@@ -4,7 +4,7 @@ Needs a sourced ROS 2 Jazzy workspace with ntrl_msgs built; nothing else in ntrl
 module, so the package stays importable without ROS. Parameters (``ntrl_planner: ros__parameters:``):
 run_dir (required), default_planner, default_planning_time, max_velocity (double[] or one value),
 max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, use_obstacles,
-obstacle_radius (0 = voxel), watch_run_s (seconds
+obstacle_radius (0 = voxel), compile (torch.compile the field when a run loads), watch_run_s (seconds
 between checks whether run_dir, e.g. the trainer's ``latest`` link, points to a new run; 0 = never),
 bag_dir ('' = no bag), bag_split_s (documented in config/planner.yaml).
 Service ``~/plan`` (ntrl_msgs/srv/PlanPath); publishes ``~/plan_events`` (ntrl_msgs/msg/PlanEvent)
@@ -49,7 +49,7 @@ class PlannerNode(Node):
         p = {
             "run_dir": "", "default_planner": "fallback", "default_planning_time": 5.0, "max_velocity": [0.5],
             "max_acceleration": 0.0, "frame_id": "world", "voxel": 0.02, "change_threshold": 0.05,
-            "use_obstacles": True, "obstacle_radius": 0.0,
+            "use_obstacles": True, "obstacle_radius": 0.0, "compile": False,
             "watch_run_s": 2.0, "bag_dir": "", "bag_split_s": 5.0,
         }
         for k, v in p.items():
@@ -65,6 +65,7 @@ class PlannerNode(Node):
         self._Run = Run
         self._serialize = serialize_message
         self.run_dir = str(g["run_dir"])
+        self._compile = bool(g["compile"])
         self._loaded = ""  # resolved path of the run being served
         self.factory = MsgFactory("rclpy")
         self.service = PlanService(None, config=cfg, factory=self.factory)
@@ -101,6 +102,11 @@ class PlannerNode(Node):
             self.get_logger().error(f"cannot load run {target}: {e}")
             self._loaded = target  # do not retry a broken run every tick
             return
+        if self._compile:
+            try:
+                self.get_logger().info(f"compiled the field in {run.compile_inference():.1f} s")
+            except Exception as e:  # noqa: BLE001 - eager still works
+                self.get_logger().warning(f"cannot compile the field, serving it eager: {e}")
         self.service.set_source(run)
         self._loaded = target
         self.get_logger().info(f"serving run {target}")

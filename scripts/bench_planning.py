@@ -77,6 +77,8 @@ def main() -> int:
     ap.add_argument("--time-limit", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--fmm-grid", type=int, default=None, help="fast-marching grid (default 256 in 2D, 96 in 3D)")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the field's embedding first "
+                    "(Run.compile_inference; compile time reported, not counted in planning times)")
     ap.add_argument("--json")
     a = ap.parse_args()
     if a.merge:
@@ -90,6 +92,8 @@ def main() -> int:
         run = Run.load(rd)
         starts, goals = problems(run, a.problems, a.seed)
         scene_rep = {}
+        if a.compile:
+            report["meta"].setdefault("compile_s", {})[run.scene.name] = run.compile_inference()
         extra = {}
         if i < len(a.ntf):
             extra["ntf"] = Run.load(a.ntf[i])

@@ -140,3 +140,23 @@ def test_euclidean_prior_keeps_a_metric_and_bounds_t_below_by_the_distance(v):
         assert tab == pytest.approx(float(m(b, a)), abs=1e-12)
         slack = 0.2 * 8 * (np.log(8) / 10 + 1e-3) * 2
         assert float(m(a, c)) <= float(m(a, b) + m(b, c)) + slack
+
+
+def test_compiled_inference_matches_eager():
+    from pathlib import Path
+
+    from ntrl_core.run import Run
+
+    run = Run.load(Path(__file__).resolve().parent.parent / "pretrained" / "c3d_0")
+    x = torch.rand(1, 37, 3) - 0.5
+    g = torch.rand(1, 3) - 0.5
+    eager = run.cost_to_go()
+    eager.set_goals(g)
+    t_eager = eager.time(x)
+    assert run.compile_inference(sizes=(1, 4)) > 0
+    fast = run.cost_to_go()
+    assert fast.embed is run.embed and fast.embed is not run.model.embed
+    fast.set_goals(g)
+    torch.testing.assert_close(fast.time(x), t_eager, rtol=1e-4, atol=1e-5)
+    fast.keep_goals(torch.tensor([True]))
+    torch.testing.assert_close(fast.time(x[:, :5]), t_eager[:, :5], rtol=1e-4, atol=1e-5)

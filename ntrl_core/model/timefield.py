@@ -158,17 +158,19 @@ class TimeField(nn.Module):
 class FieldCostToGo:
     """A trained TimeField as the planners' CostToGo: the goals' embeddings are computed once."""
 
-    def __init__(self, model: TimeField, ctx: Tensor | None = None) -> None:
+    def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None) -> None:
+        """embed: a stand-in for model.embed with its signature (e.g. a compiled one)."""
         self.model = model.eval()
         self.dof = model.dof
         self.ctx = ctx
+        self.embed = embed or model.embed
         self.goals: Tensor | None = None
         self.fg: Tensor | None = None
 
     @torch.inference_mode()
     def set_goals(self, goals: Tensor) -> None:
         self.goals = goals.detach().float()
-        self.fg = self.model.embed(self.goals, self.ctx)
+        self.fg = self.embed(self.goals, self.ctx)
 
     def keep_goals(self, keep: Tensor) -> None:
         """Keep the goals where keep (P,) is True, in order, without embedding them again."""
@@ -177,7 +179,7 @@ class FieldCostToGo:
     @torch.inference_mode()
     def time(self, x: Tensor) -> Tensor:
         p, k, d = x.shape
-        fx = self.model.embed(x.reshape(p * k, d).float(), self.ctx).reshape(p, k, -1)
+        fx = self.embed(x.reshape(p * k, d).float(), self.ctx).reshape(p, k, -1)
         g = self.goals[:, None, :].expand(p, k, d)
         return self.model.time_from_embeddings(x, g, fx, self.fg[:, None, :].expand_as(fx))
 
