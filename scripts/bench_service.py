@@ -2,8 +2,10 @@
 
 Latency = PlanService.handle: request checks, planning, whole-path validation and time
 parameterisation. "logged" adds what the node does per request: the PlanEvent and the path
-written to the MCAP run bag. Requests are the 30 of tests/data/gantry_c3d_0, answered with
-pretrained/c3d_0; the two variants alternate request by request so drift hits both alike.
+written to the MCAP run bag. "cloud" plans around the bag's last depth-camera cloud as well
+(PlanService.set_obstacles, as the node does with its obstacles topic), unlogged. Requests are
+the 30 of tests/data/gantry_c3d_0, answered with pretrained/c3d_0; the variants take turns
+going first, request by request, so drift hits all alike.
 
     python scripts/bench_service.py [--planner mppi] [--rounds 3] [--json out.json]
 """
@@ -23,7 +25,8 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from ntrl_core.run import Run  # noqa: E402
-from ntrl_ros.bag import EVENTS, PATH, RunBag, read_bag, trajectory_to_path  # noqa: E402
+from ntrl_ros.bag import CLOUD, EVENTS, PATH, RunBag, read_bag, trajectory_to_path  # noqa: E402
+from ntrl_ros.conversions import pointcloud2_to_xyz  # noqa: E402
 from ntrl_ros.interfaces import MsgFactory  # noqa: E402
 from ntrl_ros.planning import PlanService, PlanServiceConfig  # noqa: E402
 from ntrl_ros.replay import request_from_event  # noqa: E402
@@ -44,16 +47,23 @@ def main() -> int:
     reqs = [request_from_event(m, names, f) for _, _, m in read_bag(a.bag, [EVENTS])]
     for r in reqs:
         r.planner = a.planner
-    lat = {"plain": [], "logged": []}
-    codes = []
+    clouds = read_bag(a.bag, [CLOUD])
+    with_cloud = PlanService(run, config=PlanServiceConfig(default_planner=a.planner), factory=f)
+    cloud_pts = pointcloud2_to_xyz(clouds[-1][2]) if clouds else np.zeros((0, 3))
+    with_cloud.set_obstacles(cloud_pts)
+    services = {"plain": service, "logged": service, "cloud": with_cloud}
+    lat: dict[str, list[float]] = {k: [] for k in services}
+    codes: dict[str, list[int]] = {k: [] for k in services}
     with tempfile.TemporaryDirectory() as tmp, RunBag(Path(tmp) / "bag", split_s=5.0) as log:
         service.handle(reqs[0])  # warm-up
+        with_cloud.handle(reqs[0])
+        names_v = list(services)
         for rnd in range(a.rounds):
             for i, req in enumerate(reqs):
-                order = ("plain", "logged") if (i + rnd) % 2 == 0 else ("logged", "plain")
-                for variant in order:
+                k = (i + rnd) % len(names_v)
+                for variant in names_v[k:] + names_v[:k]:
                     t0 = time.perf_counter()
-                    resp = service.handle(req)
+                    resp = services[variant].handle(req)
                     if variant == "logged":
                         stamp = time.time_ns()
                         log.write(EVENTS, service.event(req, resp, (stamp // 10**9, stamp % 10**9),
@@ -61,12 +71,13 @@ def main() -> int:
                         if resp.error_code == 1:
                             log.write(PATH, trajectory_to_path(resp.trajectory, f), stamp)
                     lat[variant].append(time.perf_counter() - t0)
-                    codes.append(int(resp.error_code))
+                    codes[variant].append(int(resp.error_code))
     med = {k: float(np.median(v)) for k, v in lat.items()}
     out = {"meta": {"date": time.strftime("%Y-%m-%d"), "machine": platform.machine(),
                     "threads": torch.get_num_threads(), "command": " ".join(sys.argv)},
-           "planner": a.planner, "requests": len(reqs) * a.rounds,
-           "success_rate": float(np.mean(np.array(codes) == 1)),
+           "planner": a.planner, "requests": len(reqs) * a.rounds, "cloud_points": len(cloud_pts),
+           "success_rate": {k: float(np.mean(np.array(v) == 1)) for k, v in codes.items()},
+           "error_codes_cloud": {str(c): codes["cloud"].count(c) for c in sorted(set(codes["cloud"]))},
            "median_latency_s": med, "p95_latency_s": {k: float(np.percentile(v, 95)) for k, v in lat.items()},
            "logging_overhead": med["logged"] / med["plain"] - 1}
     print(json.dumps(out, indent=1))
