@@ -42,6 +42,9 @@ VARIANTS: dict[str, dict] = {
     "Euclidean": {"model": {"metric": "euclidean"}},
     "NTF": {"model": {"kind": "ntf"}, "loss": OFF},
     "P-NTF": {"model": {"kind": "ntf"}, "loss": {**OFF, "viscosity": 1e-3}},
+    # not in the paper: ours with the arms' smaller L_N weight (narrow corridors, where the
+    # normal points across the corridor and the optimal direction runs along it)
+    "ours w_N/5": {"loss": {"w_normal": 2e-4}},
 }
 
 
