@@ -124,7 +124,7 @@ def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
     arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
     try:
         cache.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two runs may build the same entry at once
         np.savez(tmp, **arrays)
         os.replace(tmp, path)
     except OSError:
