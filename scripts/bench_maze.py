@@ -5,7 +5,7 @@ Variants: ours, the four ablations (-L_E, -L_TD, -L_N, -L_C), the metric alterna
 MRN, Deep Norm, Euclidean) with everything else ours, and NTFields / P-NTFields as configurations
 (factorised T = |q_s - q_g| / tau, Eikonal loss only; P-NTF adds the viscosity term).
 
-    python scripts/bench_maze.py config/scenes/maze_a.yaml --epochs 100 --json out.json [--variants ours ntf ...]
+    python scripts/bench_maze.py config/scenes/maze_a.yaml --epochs 100 --json out.json [--variants=ours,-L_E,NTF]
     python scripts/bench_maze.py --merge a.json b.json ...     # one table from several partial runs
 """
 from __future__ import annotations
@@ -83,7 +83,8 @@ def table(rows: list[dict]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scenes", nargs="*")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help="comma-separated, e.g. --variants=ours,-L_E (with '=': names start with '-')")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--grid", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
@@ -91,6 +92,10 @@ def main() -> int:
     ap.add_argument("--json")
     ap.add_argument("--merge", nargs="+", help="merge JSON outputs of earlier runs into one table")
     a = ap.parse_args()
+    variants = [v.strip() for v in a.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
     if a.merge:
         rows = [r for f in a.merge for r in json.loads(Path(f).read_text())["rows"]]
         print(table(rows))
@@ -101,7 +106,7 @@ def main() -> int:
             "threads": torch.get_num_threads(), "torch": torch.__version__, "command": " ".join(sys.argv)}
     rows = []
     for s in a.scenes:
-        for v in a.variants:
+        for v in variants:
             r = run_variant(s, v, a.epochs, a.grid, a.seed)
             rows.append(r)
             print(f"{r['scene']:8s} {v:10s} abs {r['abs_error_scene_units']:.3f}  rel {r['rel_error']:.2%}  "
