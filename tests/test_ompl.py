@@ -109,6 +109,20 @@ def test_discrete_resolution_mode(problem) -> None:
     assert validate_path(robot, r.path).valid
 
 
+def test_a_path_that_clips_a_thin_wall_is_planned_again_exactly() -> None:
+    # a wall 0.004 thick with a gap: motion samples 0.3 apart (and the 10x finer re-check,
+    # 0.03 apart) step over it, so the sampled path crosses the wall and fails validation
+    lo, hi = np.zeros(2), np.ones(2)
+    scene = Scene(2, lo, hi, [Box([0.498, 0.0], [0.502, 0.8])])
+    robot = PointRobot(scene)
+    start, goal = scene.to_unit(np.array([0.2, 0.3])), scene.to_unit(np.array([0.8, 0.3]))
+    r = OMPLPlanner(robot, "rrtconnect", resolution=0.3).plan(start, goal, 20.0)
+    assert r.success, r.error
+    assert r.info.get("replanned_exact") is True and r.info.get("resimplified") is True
+    assert validate_path(robot, r.path).valid
+    assert scene.from_unit(r.path)[:, 1].max() > 0.8  # round the wall's end, not through it
+
+
 def test_3d_wall() -> None:
     scene = wall_scene(3)
     robot = PointRobot(scene)

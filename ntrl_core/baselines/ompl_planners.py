@@ -154,6 +154,7 @@ class OMPLPlanner:
         self.min_clearance = min_clearance
         self.dof = int(robot.dof)
         self._range = range_
+        self._exact: OMPLPlanner | None = None  # built on first need (see plan)
         self._build()
 
     def _build(self) -> None:
@@ -252,6 +253,20 @@ class OMPLPlanner:
         if not v.valid and self.resolution is not None:
             path, v = self._resimplify(raw)
             info["resimplified"] = True
+        if not v.valid and self.resolution is not None:
+            # the raw path itself clips a corner between motion samples: plan again with the
+            # exact (sphere-tracing) motion validator in the time that is left
+            remaining = time_limit - (time.perf_counter() - t0)
+            if remaining > 0:
+                if self._exact is None:
+                    self._exact = OMPLPlanner(self.robot, self.algorithm, simplify=self.simplify, resolution=None,
+                                              min_clearance=self.min_clearance, seed=None, range_=self._range)
+                r = self._exact.plan(start, goal, remaining)
+                info["replanned_exact"] = True
+                if r.success:
+                    info.update({k: v_ for k, v_ in r.info.items() if k not in info})
+                    return PlanResult(True, r.path, time.perf_counter() - t0, self.name, length=r.length,
+                                      info=info)
         elapsed = time.perf_counter() - t0
         info["min_clearance"] = v.min_clearance
         if not v.valid:
