@@ -22,6 +22,7 @@ Messages are rosbags objects (serialised with the typestore) or already-serialis
 """
 from __future__ import annotations
 
+import queue
 import shutil
 import threading
 import time
@@ -75,10 +76,13 @@ class RunBag:
     path: the bag directory (must not exist). typestore: rosbags Typestore with ntrl_msgs
     (default ``interfaces.typestore()``). split_s: seconds of wall clock per file (0 = one file,
     written at close). cloud_every: keep every Nth cloud given to ``write_cloud``.
+    background: ``write`` only queues the message and a worker thread serialises and writes it,
+    so a service callback does not wait for the disk (the nodes use this); an error in the
+    worker is raised by the next ``write`` or by ``close``, which first drains the queue.
     """
 
     def __init__(self, path: str | Path, typestore: Any = None, split_s: float = 5.0, cloud_every: int = 1,
-                 topics: dict[str, str] | None = None) -> None:
+                 topics: dict[str, str] | None = None, background: bool = False) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self._Writer, self._plugin = Writer, StoragePlugin.MCAP
@@ -101,6 +105,12 @@ class RunBag:
         self._written = 0  # messages in the open segment
         self._clouds_seen = 0
         self.closed = False
+        self._queue: queue.SimpleQueue | None = None
+        self._error: BaseException | None = None
+        if background:
+            self._queue = queue.SimpleQueue()
+            self._worker = threading.Thread(target=self._drain, name=f"bag {self.path.name}", daemon=True)
+            self._worker.start()
 
     # --- segments ------------------------------------------------------------------------
 
@@ -169,11 +179,45 @@ class RunBag:
 
     def write(self, topic: str, msg: Any, t_ns: int | None = None) -> None:
         """Write one message (rosbags object or CDR bytes) at bag time t_ns (default: now)."""
+        if self.closed:
+            raise BagError(f"bag {self.path} is closed")
+        if topic not in self.topics:
+            raise BagError(f"topic {topic} is not one of this bag's {list(self.topics)}")
+        if self._queue is not None:
+            self._raise_worker_error()
+            self._queue.put((topic, msg, time.time_ns() if t_ns is None else int(t_ns)))
+            return
+        self._write_now(topic, msg, t_ns)
+
+    def flush(self) -> None:
+        """Wait until every queued message is written; raises a queued write's error."""
+        if self._queue is not None and not self.closed:
+            done = threading.Event()
+            self._queue.put(done)
+            done.wait()
+        self._raise_worker_error()
+
+    def _raise_worker_error(self) -> None:
+        err, self._error = self._error, None
+        if err is not None:
+            raise BagError(f"bag {self.path}: a queued write failed: {err}") from err
+
+    def _drain(self) -> None:
+        """The background worker: write queued messages until the None that close() sends."""
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if isinstance(item, threading.Event):  # flush()
+                item.set()
+                continue
+            try:
+                self._write_now(*item)
+            except Exception as e:  # noqa: BLE001 - reported by the next write() / close()
+                self._error = e
+
+    def _write_now(self, topic: str, msg: Any, t_ns: int | None) -> None:
         with self._lock:
-            if self.closed:
-                raise BagError(f"bag {self.path} is closed")
-            if topic not in self.topics:
-                raise BagError(f"topic {topic} is not one of this bag's {list(self.topics)}")
             # serialise first: a message that does not fit its topic's type must not open a segment
             if isinstance(msg, (bytes, bytearray, memoryview)):
                 data = bytes(msg)
@@ -200,10 +244,15 @@ class RunBag:
             return keep
 
     def close(self) -> None:
+        """Write what is queued, finish the open segment; raises a queued write's error."""
+        if self._queue is not None and not self.closed:
+            self._queue.put(None)
+            self._worker.join()
         with self._lock:
             if not self.closed:
                 self._close_segment()
                 self.closed = True
+        self._raise_worker_error()
 
     def __enter__(self) -> RunBag:
         return self

@@ -78,7 +78,7 @@ class PlannerNode(Node):
         self.bag = None
         if g["bag_dir"]:
             path = new_bag_path(g["bag_dir"], NODE)
-            self.bag = RunBag(path, split_s=float(g["bag_split_s"]))
+            self.bag = RunBag(path, split_s=float(g["bag_split_s"]), background=True)
             self.bag.write_parameters(g)
             self.get_logger().info(f"logging to bag {path}")
         self.cloud = CloudAccumulator(float(g["voxel"]), float(g["change_threshold"]))

@@ -66,7 +66,8 @@ class TrainerNode(Node):
         self.bag = None
         if g["bag_dir"]:
             path = new_bag_path(g["bag_dir"], NODE)
-            self.bag = RunBag(path, split_s=float(g["bag_split_s"]), cloud_every=int(g["bag_cloud_every"]))
+            self.bag = RunBag(path, split_s=float(g["bag_split_s"]), cloud_every=int(g["bag_cloud_every"]),
+                              background=True)
             self.bag.write_parameters(g)
             self.get_logger().info(f"logging to bag {path}")
         self.status_pub = self.create_publisher(TrainingStatus, "training_status", 10)

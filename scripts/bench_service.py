@@ -2,7 +2,9 @@
 
 Latency = PlanService.handle: request checks, planning, whole-path validation and time
 parameterisation. "logged" adds what the node does per request: the PlanEvent and the path
-written to the MCAP run bag. "cloud" plans around the bag's last depth-camera cloud as well
+handed to the MCAP run bag (RunBag(background=True), as the nodes use it: a worker thread
+serialises and writes them, and the bag is closed, so everything is written, before the
+numbers are taken). "cloud" plans around the bag's last depth-camera cloud as well
 (PlanService.set_obstacles, as the node does with its obstacles topic), unlogged. Requests are
 the 30 of tests/data/gantry_c3d_0, answered with pretrained/c3d_0; the variants take turns
 going first, request by request, so drift hits all alike.
@@ -54,7 +56,7 @@ def main() -> int:
     services = {"plain": service, "logged": service, "cloud": with_cloud}
     lat: dict[str, list[float]] = {k: [] for k in services}
     codes: dict[str, list[int]] = {k: [] for k in services}
-    with tempfile.TemporaryDirectory() as tmp, RunBag(Path(tmp) / "bag", split_s=5.0) as log:
+    with tempfile.TemporaryDirectory() as tmp, RunBag(Path(tmp) / "bag", split_s=5.0, background=True) as log:
         service.handle(reqs[0])  # warm-up
         with_cloud.handle(reqs[0])
         names_v = list(services)

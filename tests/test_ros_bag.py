@@ -61,9 +61,10 @@ def _write_all(path, **kw):
     return clouds, kept
 
 
+@pytest.mark.parametrize("background", [False, True])
 @pytest.mark.parametrize("split_s", [0.0, 1e-9])  # one file; a new file for every message
-def test_bag_reads_back_both_ways(tmp_path, split_s):
-    clouds, kept = _write_all(tmp_path / "bag", split_s=split_s, cloud_every=2)
+def test_bag_reads_back_both_ways(tmp_path, split_s, background):
+    clouds, kept = _write_all(tmp_path / "bag", split_s=split_s, cloud_every=2, background=background)
     assert kept == [True, False] * 3
     files = bag_files(tmp_path / "bag")
     assert len(files) == (1 if split_s == 0 else 7) and all(f.is_file() for f in files)
@@ -102,6 +103,18 @@ def test_bag_refuses_existing_path_unknown_topic_and_writes_after_close(tmp_path
     with pytest.raises(BagError, match="closed"):
         bag.write(PARAMETERS, F.new("std_msgs/msg/String"))
     assert len(read_bag(tmp_path / "c")) == 1
+
+
+def test_background_write_errors_surface_and_lose_nothing_else(tmp_path):
+    bag = RunBag(tmp_path / "b", split_s=0, background=True)
+    bag.write(PARAMETERS, F.new("std_msgs/msg/String", data="first"), 1)
+    bag.write(STATUS, F.new("std_msgs/msg/String", data="wrong type"), 2)  # fails in the worker
+    with pytest.raises(BagError, match="queued write failed"):
+        bag.flush()  # waits for the worker, then reports the failure once
+    bag.write(PARAMETERS, F.new("std_msgs/msg/String", data="third"), 3)
+    bag.close()
+    msgs = read_bag(tmp_path / "b")
+    assert [(m[0], m[2].data) for m in msgs] == [(PARAMETERS, "first"), (PARAMETERS, "third")]
 
 
 def test_cdr_bytes_are_written_as_is(tmp_path):
