@@ -171,16 +171,16 @@ def _valid_around(run, resp, pts) -> bool:
 def test_plans_around_the_request_cloud(run, planner):
     pts = _curtain()
     svc = PlanService(run)
-    plain = svc.handle(_req(planner=planner, allowed_planning_time=10.0))
-    assert plain.error_code == ErrorCode.SUCCESS
-    assert not _valid_around(run, plain, pts)  # the plain scene's path crosses the curtain
     cloud = xyz_to_pointcloud2(pts, "world")
     resp = svc.handle(_req(planner=planner, allowed_planning_time=10.0, obstacles=cloud))
     assert resp.error_code == ErrorCode.SUCCESS, resp.message
     assert "obstacle points" in resp.message
     assert _valid_around(run, resp, pts)
     q = _path(resp)
-    assert np.any(q[:, 1] > 1.3) and np.any(q[:, 2] > 1.4)  # over the wall, round the curtain's edge
+    # over the wall and round the curtain's edge: the straight way over, at y = 1, is closed now
+    assert np.any(q[:, 1] > 1.3) and np.any(q[:, 2] > 1.4)
+    line = np.stack([np.full(50, 1.0), np.full(50, 1.0), np.linspace(1.4, 2.0, 50)], axis=1)
+    assert not validate_path(run.robot.with_obstacles(pts, 0.02), run.robot.to_unit(line)).valid
     assert validate_path(run.robot, run.robot.to_unit(q)).valid
 
 

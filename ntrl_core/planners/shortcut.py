@@ -123,8 +123,9 @@ def shortcut_path(
     if len(path) < 3:
         return path
     # drop repeated vertices first (a stalled planner leaves many)
-    step = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    path = np.concatenate([path[:1], path[1:][step > 0]]) if np.any(step == 0) else path
+    # (exact comparison: the norm of a tiny step underflows to 0 and would drop a distinct goal)
+    moved = np.any(np.diff(path, axis=0) != 0, axis=1)
+    path = np.concatenate([path[:1], path[1:][moved]]) if not np.all(moved) else path
     if len(path) < 3:
         return path
     out = _greedy(robot, path, cfg)
