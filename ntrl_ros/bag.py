@@ -77,8 +77,9 @@ class RunBag:
     (default ``interfaces.typestore()``). split_s: seconds of wall clock per file (0 = one file,
     written at close). cloud_every: keep every Nth cloud given to ``write_cloud``.
     background: ``write`` only queues the message and a worker thread serialises and writes it,
-    so a service callback does not wait for the disk (the nodes use this); an error in the
-    worker is raised by the next ``write`` or by ``close``, which first drains the queue.
+    so a service callback does not wait for the disk (the nodes use this, with CDR bytes); a
+    queued message object must not be changed afterwards. An error in the worker is raised by
+    the next ``write``, ``flush`` or ``close`` (which first drains the queue).
     """
 
     def __init__(self, path: str | Path, typestore: Any = None, split_s: float = 5.0, cloud_every: int = 1,
