@@ -26,7 +26,7 @@ ntrl_planner:
     # Radius (m) of the ball around each obstacle point; 0 = the voxel edge.
     obstacle_radius: 0.0
     # torch.compile the field when a run loads (15-30 s per load on a 2-core CPU, during which
-    # requests wait); then each MPPI iteration's model call is about 1.3-1.9x faster.
+    # requests wait); model calls were 1.3-1.9x faster on a loaded CPU, no end-to-end gain quiet.
     compile: false
     # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
     bag_dir: ''

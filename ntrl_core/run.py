@@ -98,8 +98,9 @@ class Run:
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 100, 200)) -> float:
         """torch.compile the embedding the planners call, and compile it now for batches of
         ``sizes`` points (one goal, both ends, an MPPI iteration one way and both ways), so that
-        no request pays for it. Returns the seconds it took. Planners made afterwards use it;
-        for a long-lived planner (a service) it takes about 1.3-1.9x off each model call."""
+        no request pays for it. Returns the seconds it took. Planners made afterwards use it.
+        Measured on a loaded 2-core CPU: each model call 1.3-1.9x faster; end to end on a quiet
+        one, no gain beyond noise (docs/RESULTS.md §2), hence off by default."""
         import time
 
         t0 = time.perf_counter()

@@ -181,6 +181,9 @@ def test_plans_around_the_request_cloud(run, planner):
     assert np.any(q[:, 1] > 1.3) and np.any(q[:, 2] > 1.4)
     line = np.stack([np.full(50, 1.0), np.full(50, 1.0), np.linspace(1.4, 2.0, 50)], axis=1)
     assert not validate_path(run.robot.with_obstacles(pts, 0.02), run.robot.to_unit(line)).valid
+    # the request's cloud is what the service checks against: a start inside it is refused
+    inside = svc.handle(_req(start=[1.0, 0.5, 1.7], planner=planner, obstacles=cloud))
+    assert inside.error_code == ErrorCode.START_STATE_IN_COLLISION and "obstacle cloud" in inside.message
     assert validate_path(run.robot, run.robot.to_unit(q)).valid
 
 
