@@ -210,13 +210,15 @@ class StaticTransform:
 # --- filters ---------------------------------------------------------------------------------
 
 
-def crop_to_bounds(points: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """Keep the points with lower <= p <= upper on every axis. points: (N, d); lower, upper: (d,)."""
+def crop_to_bounds(points: np.ndarray, lower: np.ndarray, upper: np.ndarray, mask: bool = False) -> np.ndarray:
+    """Keep the points with lower <= p <= upper on every axis. points: (N, d); lower, upper: (d,).
+    mask: return the (N,) bool selection instead of the points."""
     p = np.asarray(points, dtype=np.float64)
     lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
     if p.ndim != 2 or lo.shape != (p.shape[1],) or hi.shape != (p.shape[1],):
         raise ValueError(f"points (N, d) and bounds (d,) expected, got {p.shape}, {lo.shape}, {hi.shape}")
-    return p[np.all((p >= lo) & (p <= hi), axis=1)]
+    keep = np.all((p >= lo) & (p <= hi), axis=1)
+    return keep if mask else p[keep]
 
 
 # voxel keys pack 3 signed 21-bit voxel indices into one int64 (±1e6 voxels per axis)

@@ -22,7 +22,7 @@ from ntrl_core.planners.base import Planner
 from ntrl_core.run import PLANNERS
 from ntrl_core.validate import validate_path
 
-from .conversions import CloudAccumulator, crop_to_bounds, duration_msg, joint_positions, pointcloud2_to_xyz
+from .conversions import crop_to_bounds, duration_msg, joint_positions, pointcloud2_to_xyz, voxel_downsample
 from .interfaces import MsgFactory
 
 RESPONSE_TYPE = "ntrl_msgs/srv/PlanPath_Response"
@@ -337,14 +337,11 @@ class PlanService:
         if self._live.get("source") is not pts:
             q = np.zeros((len(pts), 3))
             q[:, : base.dof] = pts[:, : base.dof]  # a planar robot ignores z
-            lo, hi = np.zeros(3), np.zeros(3)
-            lo[: base.dof], hi[: base.dof] = base.from_unit(base.lower), base.from_unit(base.upper)
-            if cfg.obstacle_voxel > 0:  # the node's own filter: crop, voxel centres
-                acc = CloudAccumulator(cfg.obstacle_voxel, bounds=(lo, hi))
-                acc.replace(q)
-                q = acc.points()
-            else:
-                q = crop_to_bounds(q[np.all(np.isfinite(q), axis=1)], lo, hi)
+            q = q[np.all(np.isfinite(q), axis=1)]
+            q = q[crop_to_bounds(q[:, : base.dof], base.from_unit(base.lower), base.from_unit(base.upper),
+                                 mask=True)]
+            if cfg.obstacle_voxel > 0 and len(q):
+                q = voxel_downsample(q, cfg.obstacle_voxel)
             q = q[:, : base.dof]
             radius = cfg.obstacle_radius if cfg.obstacle_radius is not None else (cfg.obstacle_voxel or None)
             robot = base.with_obstacles(q, radius) if len(q) else base
