@@ -23,7 +23,8 @@ ntrl_planner:
     # Plan around obstacle clouds on top of the trained scene: the request's cloud, else the
     # latest from the obstacles topic (start, goal and path are checked against it too).
     use_obstacles: true
-    # Radius (m) of the ball around each obstacle point; 0 = the voxel edge.
+    # Radius (m) of the ball each obstacle point stands for; 0 = the voxel edge. The voxel filter
+    # adds how far it moved points (at most a voxel diagonal), so no filtered cloud has gaps.
     obstacle_radius: 0.0
     # torch.compile the field when a run loads (15-30 s per load on a 2-core CPU, during which
     # requests wait); model calls were 1.3-1.9x faster on a loaded CPU, no end-to-end gain quiet.

@@ -144,7 +144,8 @@ class PlannerNode(Node):
             if self.cloud.replace(pointcloud2_to_xyz(msg)):
                 self.get_logger().info(f"scene changed: {self.cloud.change():.1%} of voxels")
                 self.cloud.accept()
-                self.service.set_obstacles(self.cloud.points())  # requests without a cloud plan around it
+                # requests without a cloud of their own plan around this one
+                self.service.set_obstacles(self.cloud.points(), self.cloud.spread)
         except ValueError as e:
             self.get_logger().warning(f"bad obstacle cloud: {e}")
 

@@ -87,8 +87,10 @@ class PlanServiceConfig:
     use_obstacles: bool = True
     #: the cloud is cropped to the bounds and voxel-filtered at this size (scene units; 0 = off)
     obstacle_voxel: float = 0.02
-    #: each point is a ball of this radius (scene units); None: the voxel size, so that the balls
-    #: of neighbouring voxels overlap and a surface seen by a sensor stays closed
+    #: each point of the cloud stands for a ball of this radius (scene units); None: the voxel
+    #: size, which closes a surface sampled up to about 2.8 voxels apart. The filtered balls get
+    #: this radius plus how far the filter moved points (at most the voxel's diagonal), so they
+    #: cover every original ball: filtering never opens a gap a path could slip through.
     obstacle_radius: float | None = None
 
 
@@ -159,7 +161,7 @@ class PlanService:
         self._make: PlannerSource | None = None
         self._run: Any = None
         self.robot = None
-        self._latest: np.ndarray | None = None  # set_obstacles, scene units
+        self._latest: tuple[np.ndarray, float] | None = None  # set_obstacles: points, spread
         self._live: dict[str, Any] = {}  # the last obstacle cloud's robot and planners
         #: seconds the last handle() took, request in -> response out (for PlanEvent.latency)
         self.last_latency = 0.0
@@ -183,14 +185,17 @@ class PlanService:
             else:
                 raise TypeError(f"source must be a Run, a callable name -> Planner or None, not {type(source)}")
 
-    def set_obstacles(self, points: np.ndarray | None) -> None:
+    def set_obstacles(self, points: np.ndarray | None, spread: float = 0.0) -> None:
         """The latest obstacle cloud (N, dof), scene units (None or empty: none), used by
-        requests that carry no cloud of their own."""
+        requests that carry no cloud of their own. spread: the points were filtered already and
+        every original point lies within this of one of them (``CloudAccumulator.spread``)."""
         pts = None if points is None else np.asarray(points, dtype=np.float64)
         if pts is not None and (pts.ndim != 2 or len(pts) == 0):
             pts = None
+        if not (np.isfinite(spread) and spread >= 0):
+            raise ValueError(f"spread must be a non-negative number, got {spread}")
         with self._lock:
-            self._latest = pts
+            self._latest = None if pts is None else (pts, float(spread))
 
     # --- the service ---------------------------------------------------------------------
 
@@ -273,16 +278,16 @@ class PlanService:
                           f"goal {np.round(goal, 6).tolist()} is in collision (clearance {float(clear[1]):.3g})")
 
         cloud = getattr(req, "obstacles", None)
-        pts = self._latest
+        pts, spread = self._latest or (None, 0.0)
         if cloud is not None and int(getattr(cloud, "width", 0)) * int(getattr(cloud, "height", 0)) > 0:
             try:
-                pts = pointcloud2_to_xyz(cloud)
+                pts, spread = pointcloud2_to_xyz(cloud), 0.0
             except ValueError as e:
                 raise _Reject(ErrorCode.INVALID_OBSTACLES, f"obstacles: {e}") from None
             self.last_obstacles = pts
             if self.on_obstacles is not None:
                 self.on_obstacles(pts)
-        robot, planner, n_obst = self._with_obstacles(pts, name)
+        robot, planner, n_obst = self._with_obstacles(pts, spread, name)
         if n_obst:
             clear = robot.exact_clearance(np.stack([us, ug]))
             for c, q, what, code in ((clear[0], start, "start", ErrorCode.START_STATE_IN_COLLISION),
@@ -324,10 +329,11 @@ class PlanService:
             msg += f", around {n_obst} obstacle points"
         return dict(base, error_code=ErrorCode.SUCCESS, message=msg, trajectory=self._trajectory(q, times))
 
-    def _with_obstacles(self, pts: np.ndarray | None, name: str) -> tuple[Any, Planner, int]:
+    def _with_obstacles(self, pts: np.ndarray | None, spread: float, name: str) -> tuple[Any, Planner, int]:
         """(robot, planner, number of obstacle points) for a request with cloud ``pts`` (N, 3),
-        scene units, or None. The robot and planners of the last cloud are kept for the next
-        request with the same cloud (a node's latest cloud changes far less often than requests)."""
+        scene units, or None, whose points stand for original points within ``spread``. The
+        robot and planners of the last cloud are kept for the next request with the same cloud
+        (a node's latest cloud changes far less often than requests)."""
         cfg = self.config
         base = self.robot
         if pts is None or not cfg.use_obstacles or not hasattr(base, "with_obstacles"):
@@ -341,9 +347,12 @@ class PlanService:
             q = q[crop_to_bounds(q[:, : base.dof], base.from_unit(base.lower), base.from_unit(base.upper),
                                  mask=True)]
             if cfg.obstacle_voxel > 0 and len(q):
-                q = voxel_downsample(q, cfg.obstacle_voxel)
+                q, moved = voxel_downsample(q, cfg.obstacle_voxel, spread=True)
+                spread += moved
             q = q[:, : base.dof]
             radius = cfg.obstacle_radius if cfg.obstacle_radius is not None else (cfg.obstacle_voxel or None)
+            if radius is not None or spread > 0:  # None: the cloud's own spacing decides
+                radius = (radius or 0.0) + spread
             robot = base.with_obstacles(q, radius) if len(q) else base
             self._live = {"source": pts, "robot": robot, "n": len(q), "planners": {}}
         live = self._live

@@ -243,6 +243,21 @@ def test_crop_and_voxel_downsample():
         voxel_downsample(np.array([[1e9, 0, 0]]), 0.001)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31), st.integers(1, 400), st.floats(0.01, 0.5))
+def test_voxel_filters_report_how_far_points_moved(seed, n, voxel):
+    from scipy.spatial import cKDTree
+
+    p = np.random.default_rng(seed).uniform(-1, 1, (n, 3)).astype(np.float32).astype(np.float64)
+    c, spread = voxel_downsample(p, voxel, spread=True)
+    np.testing.assert_array_equal(c, voxel_downsample(p, voxel))
+    d = cKDTree(c).query(p)[0]
+    assert d.max() <= spread + 1e-12 and spread <= np.sqrt(3) * voxel
+    acc = CloudAccumulator(voxel)
+    acc.add(p)
+    assert cKDTree(acc.points()).query(p)[0].max() <= acc.spread + 1e-9
+
+
 def test_cloud_accumulator_merges_and_detects_change():
     rng = np.random.default_rng(1)
     wall = np.stack([np.full(2000, 0.5), rng.uniform(0, 1, 2000), rng.uniform(0, 1, 2000)], axis=1)

@@ -494,6 +494,8 @@ def test_planner_cloud_callback_never_raises(ros: Ros) -> None:
     cube = ros.cloud(np.random.default_rng(0).uniform(-0.5, 0.5, (500, 3)))
     deliver(node, "obstacles", cube)
     assert since(node, n_log, "info")[-1].startswith("scene changed: ")
+    pts, spread = node.service._latest  # voxel centres, and how far they are from the points
+    assert len(pts) == len(node.cloud) and spread == node.cloud.spread > 0
     n_log = len(node.get_logger().records)
     deliver(node, "obstacles", cube)  # the same scene again: no change
     assert since(node, n_log, "info") == []

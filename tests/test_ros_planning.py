@@ -206,6 +206,34 @@ def test_latest_cloud_serves_requests_without_one(run):
     assert off.handle(_req(start=[1.0, 0.5, 1.7])).error_code == ErrorCode.SUCCESS
 
 
+def test_filtered_clouds_cover_every_original_ball(run):
+    """The node hands the service voxel centres; a float32 cloud sampled at the voxel spacing
+    then has rows merged and centres up to 2 voxels apart. With the accumulator's spread the
+    service's balls still cover every original point's ball, so no gap opens in the curtain."""
+    from scipy.spatial import cKDTree
+
+    from ntrl_ros.conversions import CloudAccumulator
+
+    raw = _curtain().astype(np.float32).astype(np.float64)  # what a PointCloud2 carries
+    acc = CloudAccumulator(0.02)
+    acc.replace(raw)
+    centres = acc.points()
+    gy, gz = np.meshgrid(np.linspace(0.1, 1.2, 221), np.linspace(1.4, 1.9, 101))
+    plane = np.stack([np.full(gy.size, 1.0), gy.ravel(), gz.ravel()], axis=1)
+    gap = plane[np.argmax(cKDTree(centres).query(plane)[0])]
+    assert cKDTree(centres).query(gap)[0] > 0.02 > cKDTree(raw).query(gap)[0]  # a hole without spread
+    svc = PlanService(run)
+    svc.set_obstacles(centres, acc.spread)
+    resp = svc.handle(_req(start=gap.tolist()))
+    assert resp.error_code == ErrorCode.START_STATE_IN_COLLISION and "obstacle cloud" in resp.message
+    # the request path: the service's own centroid filter adds the distance it moved points
+    cloud = xyz_to_pointcloud2(raw, "world")
+    resp = svc.handle(_req(start=gap.tolist(), obstacles=cloud))
+    assert resp.error_code == ErrorCode.START_STATE_IN_COLLISION
+    with pytest.raises(ValueError, match="spread"):
+        svc.set_obstacles(centres, -1.0)
+
+
 def test_cloud_outside_the_bounds_changes_nothing(run):
     svc = PlanService(run)
     far = xyz_to_pointcloud2(np.array([[5.0, 5.0, 5.0], [-1.0, 0.5, 0.5]]), "world")
