@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import os
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +38,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[TimeField, d
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
         blob = torch.load(path, map_location=device, weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+    except Exception as e:  # noqa: BLE001 - junk bytes raise anything from struct.error to IndexError
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(f"checkpoint {path} is corrupt or not a torch file ({first[:160]})") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:

@@ -66,6 +66,28 @@ def _load_run(args) -> Run:
 
 
 # --- commands -----------------------------------------------------------------------------
+def _init_model(source: str, dof: int, cfg: RunConfig):
+    """The model of run directory or checkpoint ``source`` to train on from; its model settings
+    replace cfg.model (the weights only fit the architecture they were trained with)."""
+    import dataclasses
+
+    from .checkpoint import load_checkpoint
+    from .model.timefield import ModelConfig
+
+    path = Path(source)
+    model, meta = load_checkpoint(path / "checkpoint.pt" if path.is_dir() else path)
+    if model.dof != dof:
+        raise UsageError(f"--init {source}: its model is for {model.dof} DOF, the scene has {dof}")
+    theirs = meta["run_config"]["model"]
+    ours = dataclasses.asdict(cfg.model)
+    differ = sorted(k for k in theirs if k != "seed" and ours.get(k) != theirs[k] and k in ours)
+    if differ:
+        print(f"ntrl train: --init keeps the model settings of {source} ({', '.join(differ)} differ "
+              "from the config)", file=sys.stderr)
+    cfg.model = ModelConfig(**theirs)
+    return model
+
+
 def cmd_train(args) -> int:
     from .evaluate import default_eval_goals, fmm_error
     from .robot import PointRobot
@@ -94,6 +116,9 @@ def cmd_train(args) -> int:
 
         if not torch.cuda.is_available():
             raise UsageError("--device cuda asked for, but this torch sees no CUDA device")
+    init = None
+    if args.init:
+        init = _init_model(args.init, robot.dof, cfg)  # before --out, which may be the same run
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene_copy = copy_scene(args.scene, out / "scene")
@@ -107,10 +132,12 @@ def cmd_train(args) -> int:
     (out / "log.jsonl").unlink(missing_ok=True)
     meta = {"scene": str(scene_copy.relative_to(out)), "kind": scene.kind, "dof": robot.dof,
             "status": "training", "sample_time_s": round(t_samples, 3)}
+    if init is not None:
+        meta["init_from"] = str(Path(args.init).resolve())
     # written first so that a run can be inspected (plan, plot) while it trains
     (out / "run.json").write_text(json.dumps(meta, indent=2))
     t1 = time.perf_counter()
-    model, records = train(robot, samples, cfg, out, evaluator=evaluator, progress=not args.quiet)
+    model, records = train(robot, samples, cfg, out, evaluator=evaluator, progress=not args.quiet, model=init)
     t_train = time.perf_counter() - t1
     meta.update(status="done", epochs_run=len(records), train_time_s=round(t_train, 3),
                 final=records[-1] if records else {})
@@ -253,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int)
     t.add_argument("--eval-every", type=int, help="log the error against fast marching every N epochs")
     t.add_argument("--compile", action="store_true", help="torch.compile the training step (long runs)")
+    t.add_argument("--init", metavar="RUN", help="start from this run's (or checkpoint's) weights: train a run "
+                   "longer, or again after its scene changed (its model settings are kept)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(fn=cmd_train)
 

@@ -39,6 +39,32 @@ def test_train_writes_a_complete_run(run, capsys):
     assert json.loads((r / "run.json").read_text())["epochs_run"] == 3
 
 
+def test_train_init_starts_from_a_run(run, capsys, tmp_path):
+    import torch
+
+    from ntrl_core.checkpoint import load_checkpoint
+
+    # lr ~0: the new run's weights must be the old run's, whatever the config says of the model
+    (tmp_path / "still.yaml").write_text("model: {width: 64}\ntrain: {lr: 1.0e-12, weight_decay: 0.0}\n")
+    rc = main(["train", str(run / "scene.yaml"), "--out", str(tmp_path / "more"), "--config",
+               str(tmp_path / "still.yaml"), "--init", str(run / "run"), "--epochs", "1", "--quiet"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "keeps the model settings" in err and "width" in err
+    old, _ = load_checkpoint(run / "run" / "checkpoint.pt")
+    new, meta = load_checkpoint(tmp_path / "more" / "checkpoint.pt")
+    assert meta["run_config"]["model"]["width"] == 32
+    for (k, a), b in zip(old.state_dict().items(), new.state_dict().values()):
+        assert torch.allclose(a, b, atol=1e-6), k
+    assert json.loads((tmp_path / "more" / "run.json").read_text())["init_from"].endswith("run")
+    # a checkpoint that is not one is refused with one line
+    (tmp_path / "bad.pt").write_bytes(b"junk")
+    rc = main(["train", str(run / "scene.yaml"), "--out", str(tmp_path / "x"), "--init", str(tmp_path / "bad.pt")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "corrupt" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()  # nothing written before the input was checked
+
+
 def test_field_follows_the_grid_convention(run, capsys):
     t, s = run / "T.npy", run / "S.npy"
     assert main(["field", str(run / "run"), "--goal", "0.5", "1.0", "--grid", "20", "--out", str(t),

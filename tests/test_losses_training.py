@@ -3,6 +3,8 @@ and checkpoints that load safely or refuse clearly."""
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ntrl_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ntrl_core.config import ConfigError, RunConfig
@@ -147,6 +149,31 @@ def test_corrupt_or_foreign_checkpoints_are_refused(tmp_path):
         load_checkpoint(foreign)
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(max_size=4096), st.integers(0, 3))
+def test_any_bytes_are_a_checkpoint_or_a_clear_error(tmp_path, blob, cut):
+    """Junk, truncated or bit-flipped files: CheckpointError, never another exception."""
+    m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16))
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, m, RunConfig(model=ModelConfig(n_freq=8, width=16, blocks=1, latent=16)).to_dict())
+    raw = bytearray(good.read_bytes())
+    if cut == 1:
+        raw = raw[: len(blob) % len(raw)]
+    elif cut == 2 and blob:
+        for i, b in enumerate(blob[:64]):
+            raw[(i * 7919 + b) % len(raw)] ^= 1 + b % 255
+    elif cut == 3:
+        raw = bytearray(blob)
+    if cut == 0:
+        raw = bytearray(blob[:1]) + raw[1:]
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(bytes(raw))
+    try:
+        load_checkpoint(bad)
+    except CheckpointError:
+        pass
 
 
 def test_pickled_code_in_a_checkpoint_is_never_run(tmp_path):
