@@ -27,6 +27,9 @@ class SampleConfig:
     seed: int = 0
     #: where cached samples live; None = $NTRL_CACHE or ~/.cache/ntrl
     cache_dir: str | None = None
+    #: the cache keeps its most recently used entries within this many MB (one entry of 100k
+    #: pairs in 3D is about 5 MB)
+    cache_max_mb: float = 1024.0
 
 
 def default_cache_dir() -> Path:
@@ -88,10 +91,36 @@ def _goals(rng: np.random.Generator, starts: np.ndarray, lo: np.ndarray, hi: np.
     return goals
 
 
+def prune_cache(cache: Path, max_mb: float, keep: Path | None = None) -> list[Path]:
+    """Delete the least recently used sample files in ``cache`` until they total at most
+    ``max_mb`` (``keep`` always stays). Returns the deleted paths."""
+    entries = []
+    for f in cache.glob("samples-*.npz"):
+        try:
+            st = f.stat()
+        except OSError:
+            continue  # removed meanwhile by another run
+        entries.append((st.st_mtime, st.st_size, f))
+    total = sum(e[1] for e in entries)
+    gone = []
+    for _, size, f in sorted(entries, key=lambda e: e[0]):
+        if total <= max_mb * 1e6:
+            break
+        if keep is not None and f == keep:
+            continue
+        try:
+            f.unlink()
+        except OSError:
+            continue
+        total -= size
+        gone.append(f)
+    return gone
+
+
 def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
     """All n_pairs training pairs (float32 tensors), from the cache when present."""
     key_src = json.dumps({"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
-                          "samples": {k: v for k, v in asdict(cfg).items() if k != "cache_dir"}},
+                          "samples": {k: v for k, v in asdict(cfg).items() if not k.startswith("cache_")}},
                          sort_keys=True)
     key = hashlib.sha256(key_src.encode()).hexdigest()[:20]
     cache = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir()
@@ -99,7 +128,9 @@ def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
     if path.exists():
         try:
             z = np.load(path)
-            return Batch(*(torch.from_numpy(z[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+            batch = Batch(*(torch.from_numpy(z[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+            os.utime(path)  # recently used: the last to be pruned
+            return batch
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache entry is simply rebuilt
     rng = np.random.default_rng(cfg.seed)
@@ -127,6 +158,7 @@ def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two runs may build the same entry at once
         np.savez(tmp, **arrays)
         os.replace(tmp, path)
+        prune_cache(cache, cfg.cache_max_mb, keep=path)
     except OSError:
         pass  # caching is an optimisation; a read-only home must not stop training
     return Batch(*(torch.from_numpy(arrays[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))

@@ -112,6 +112,31 @@ def test_tiny_training_run_learns_free_space_to_stated_error(tmp_path):
     assert meta["run_config"]["model"]["width"] == 48
 
 
+def test_sample_cache_keeps_the_recently_used_within_its_size(tmp_path):
+    import os
+    import time
+
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    speed = SpeedField(robot, SpeedConfig(), "maze")
+    cfgs = [SampleConfig(n_pairs=1000, seed=k, cache_dir=str(tmp_path), cache_max_mb=0.1) for k in range(3)]
+    make_samples(robot, speed, cfgs[0])
+    size = next(tmp_path.glob("samples-*.npz")).stat().st_size
+    assert 0.034e6 < size < 0.05e6  # so 0.1 MB holds two entries, not three
+    first = next(tmp_path.glob("samples-*.npz"))
+    os.utime(first, (time.time() - 100, time.time() - 100))
+    make_samples(robot, speed, cfgs[1])
+    second = next(f for f in tmp_path.glob("samples-*.npz") if f != first)
+    os.utime(second, (time.time() - 200, time.time() - 200))
+    make_samples(robot, speed, cfgs[0])  # a cache hit: the first is recent again
+    make_samples(robot, speed, cfgs[2])  # over the limit: the least recently used goes
+    left = set(tmp_path.glob("samples-*.npz"))
+    assert first in left and second not in left and len(left) == 2
+    # the entry just written stays even when it alone exceeds the limit
+    tiny = SampleConfig(n_pairs=1000, seed=9, cache_dir=str(tmp_path), cache_max_mb=0.0)
+    make_samples(robot, speed, tiny)
+    assert len(list(tmp_path.glob("samples-*.npz"))) == 1
+
+
 def test_samples_are_cached_and_repeatable(tmp_path):
     scene = Scene(2, [0, 0], [1, 1])
     robot = PointRobot(scene)
