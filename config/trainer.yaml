@@ -26,8 +26,12 @@ ntrl_trainer:
     accumulate: replace
     # Do not train on fewer occupied voxels than this (an empty or blocked view).
     min_points: 10
-    # Obstacle ball radius per voxel point (m); 0 = 0.75 x voxel, so neighbouring balls overlap.
+    # Radius (m) of the ball each cloud point stands for. The trained scene puts balls of this
+    # radius plus half the voxel diagonal at the voxel centres, so they cover every cloud point.
     point_radius: 0.0
+    # Start each retraining from the latest run's weights (faster to a good field after a small
+    # change); false: every training starts from random weights.
+    warm_start: true
     # Runs go to out_dir/run_NNN; out_dir/latest links to the newest complete one (the planner's run_dir).
     out_dir: ntrl_runs
     # Scene kind for the training defaults (c3d: a point robot in a 3D box workspace).

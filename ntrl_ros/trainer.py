@@ -51,8 +51,13 @@ class TrainerConfig:
     accumulate: str = "replace"
     #: fewer occupied voxels than this: do not train (an empty or nearly empty view)
     min_points: int = 10
-    #: obstacle ball radius per voxel point (scene units); None = 0.75 x voxel (neighbours overlap)
+    #: radius of the ball each cloud point stands for (scene units; None = 0). The trained scene
+    #: has balls at the voxel centres of this radius plus half the voxel diagonal, so they cover
+    #: every point of the cloud and a surface seen densely stays closed
     point_radius: float | None = None
+    #: start each retraining from the latest run's weights (a scene that changed a little has a
+    #: field that changed a little); a model of other settings starts afresh
+    warm_start: bool = True
     #: where runs go: out_dir/run_NNN, out_dir/latest -> the newest finished run
     out_dir: str = "ntrl_runs"
     #: scene kind for the training defaults (ntrl_core.config.defaults_for_kind)
@@ -68,7 +73,7 @@ class TrainerConfig:
     def from_params(cls, params: dict[str, Any]) -> TrainerConfig:
         """From flat ROS parameters (the trainer node's; unknown keys are ignored).
 
-        ROS parameters cannot be None: point_radius 0 = auto, epochs 0 = the run config's,
+        ROS parameters cannot be None: point_radius 0 = none, epochs 0 = the run config's,
         run_config '' = none (else a YAML path).
         """
         import dataclasses
@@ -217,7 +222,7 @@ class TrainerLogic:
         from ntrl_core.scene.cloud import PointCloud
 
         c = self.config
-        r = 0.75 * c.voxel if c.point_radius is None else float(c.point_radius)
+        r = self.cloud.spread + (float(c.point_radius) if c.point_radius is not None else 0.0)
         return Scene(3, self.lower, self.upper, [PointCloud(pts, r)], kind=c.kind, name="scene")
 
     def train_run(self, pts: np.ndarray) -> Path:
@@ -252,8 +257,11 @@ class TrainerLogic:
                     "status": "training", "sample_time_s": round(time.perf_counter() - t0, 3),
                     "source": "ntrl_ros.trainer", "obstacle_points": int(len(pts))}
             (tmp / "run.json").write_text(json.dumps(meta, indent=2))
+            init = self._warm_model(cfg)
+            if init is not None:
+                meta["init_from"] = self.latest_run.name
             t1 = time.perf_counter()
-            _model, records = train(robot, samples, cfg, tmp, progress=False)
+            _model, records = train(robot, samples, cfg, tmp, progress=False, model=init)
             meta.update(status="done", epochs_run=len(records), train_time_s=round(time.perf_counter() - t1, 3),
                         final=records[-1] if records else {})
             (tmp / "run.json").write_text(json.dumps(meta, indent=2))
@@ -267,6 +275,24 @@ class TrainerLogic:
             self._tmp = None
         self._point_latest(final)
         return final
+
+    def _warm_model(self, cfg):
+        """The latest run's model to start from, or None (cold start: off, no run yet, a model of
+        other settings, or an unreadable checkpoint)."""
+        import dataclasses
+
+        from ntrl_core.checkpoint import CheckpointError, load_checkpoint
+
+        run = self.latest_run
+        if not self.config.warm_start or run is None:
+            return None
+        try:
+            model, meta = load_checkpoint(run / "checkpoint.pt")
+        except CheckpointError:
+            return None
+        theirs = {k: v for k, v in meta["run_config"]["model"].items() if k != "seed"}
+        ours = {k: v for k, v in dataclasses.asdict(cfg.model).items() if k != "seed"}
+        return model if theirs == ours and model.dof == 3 else None
 
     def _point_latest(self, run: Path) -> None:
         link = self.out_dir / "latest"

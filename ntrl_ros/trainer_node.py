@@ -4,7 +4,7 @@ Needs a sourced ROS 2 Jazzy workspace with ntrl_msgs built; without rclpy ``main
 line and exits 1, and the module still imports (nothing else in ntrl imports it).
 Parameters (``ntrl_trainer: ros__parameters:``, documented in config/trainer.yaml):
 cloud_topic, qos (sensor_data | reliable), qos_depth, frame_id, cloud_translation, cloud_rotation,
-lower, upper, voxel, change_threshold, accumulate, min_points, point_radius, out_dir, kind,
+lower, upper, voxel, change_threshold, accumulate, min_points, point_radius, warm_start, out_dir, kind,
 run_config, epochs, seed, status_rate, bag_dir, bag_split_s, bag_cloud_every.
 Subscribes ``cloud_topic`` (sensor_msgs/msg/PointCloud2); publishes ``training_status``
 (ntrl_msgs/msg/TrainingStatus) at status_rate Hz; logs both to a RunBag under bag_dir.
@@ -32,7 +32,8 @@ DEFAULTS: dict = {
     "cloud_topic": "points", "qos": "sensor_data", "qos_depth": 5, "frame_id": "world",
     "cloud_translation": [0.0, 0.0, 0.0], "cloud_rotation": [0.0, 0.0, 0.0, 1.0],
     "lower": [0.0, 0.0, 0.0], "upper": [2.0, 2.0, 2.0], "voxel": 0.05, "change_threshold": 0.1,
-    "accumulate": "replace", "min_points": 10, "point_radius": 0.0, "out_dir": "ntrl_runs", "kind": "c3d",
+    "accumulate": "replace", "min_points": 10, "point_radius": 0.0, "warm_start": True,
+    "out_dir": "ntrl_runs", "kind": "c3d",
     "run_config": "", "epochs": 0, "seed": 0, "status_rate": 1.0,
     "bag_dir": "", "bag_split_s": 5.0, "bag_cloud_every": 5,
 }

@@ -1,10 +1,12 @@
 """TrainerLogic: change detection on accumulated clouds, background training, atomic run directories."""
+import json
 import math
 import threading
 import time
 
 import numpy as np
 import pytest
+import torch
 
 from ntrl_core.run import Run
 from ntrl_ros.trainer import DONE, FAILED, IDLE, TRAINING, TrainerConfig, TrainerLogic
@@ -110,6 +112,21 @@ def test_tiny_training_gives_a_loadable_run(tmp_path):
     assert c[0] <= 0 < c[1]
     msg = t.status_msg(2.0)
     assert msg.state == DONE and msg.epoch == 2 and msg.checkpoint_path == s["checkpoint"]
+    # the box moves: the next training starts from run_000's weights
+    warm = t._warm_model(t.run_config())
+    assert warm is not None and all(torch.equal(a, b) for a, b in zip(warm.state_dict().values(),
+                                                                       run.model.state_dict().values()))
+    moved = box_cloud([0.5, 1.2, 0.4])  # faces on voxel boundaries: points up to a half diagonal off
+    assert t.on_cloud(moved, 3.0) and t.wait(300)
+    assert json.loads((tmp_path / "runs" / "run_001" / "run.json").read_text())["init_from"] == "run_000"
+    # every point of the cloud lies inside the trained scene's obstacles (filtering lost none)
+    run1 = Run.load(tmp_path / "runs" / "run_001")
+    assert np.all(run1.robot.exact_clearance(run1.scene.to_unit(moved)) <= 0)
+    other = t.run_config()
+    other.model.width = 48  # weights of another shape cannot seed it
+    assert t._warm_model(other) is None
+    t.config.warm_start = False
+    assert t._warm_model(t.run_config()) is None
 
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
