@@ -88,7 +88,7 @@ class PlanServiceConfig:
     #: the cloud is cropped to the bounds and voxel-filtered at this size (scene units; 0 = off)
     obstacle_voxel: float = 0.02
     #: each point of the cloud stands for a ball of this radius (scene units); None: the voxel
-    #: size, which closes a surface sampled up to about 2.8 voxels apart. The filtered balls get
+    #: size, which closes a surface sampled on a grid up to 1.4 voxels apart. The filtered balls get
     #: this radius plus how far the filter moved points (at most the voxel's diagonal), so they
     #: cover every original ball: filtering never opens a gap a path could slip through.
     obstacle_radius: float | None = None
