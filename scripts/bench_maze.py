@@ -45,6 +45,10 @@ VARIANTS: dict[str, dict] = {
     # not in the paper: ours with the arms' smaller L_N weight (narrow corridors, where the
     # normal points across the corridor and the optimal direction runs along it)
     "ours w_N/5": {"loss": {"w_normal": 2e-4}},
+    # not in the paper: ours with T = |q_s - q_g| + D (learns open 3D space faster, RESULTS 3b)
+    "ours +prior": {"model": {"euclidean_prior": True}},
+    # not in the paper: ours with a TD step 2.5x the paper's (information travels further per step)
+    "ours h=0.05": {"loss": {"td_step": 0.05}},
 }
 
 
