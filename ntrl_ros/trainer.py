@@ -137,6 +137,9 @@ class TrainerLogic:
         self._loss, self._error = math.nan, math.nan
         self._tmp: Path | None = None
         self.latest_run: Path | None = None
+        latest = self.out_dir / "latest"
+        if (latest / "checkpoint.pt").is_file():  # a node restarted on its runs folder warm-starts too
+            self.latest_run = latest.resolve()
         self.trainings = 0  # started
         self.last_stamp: float | None = None
         self._last_traceback = ""  # of the last failed training, for logs

@@ -127,6 +127,10 @@ def test_tiny_training_gives_a_loadable_run(tmp_path):
     assert t._warm_model(other) is None
     t.config.warm_start = False
     assert t._warm_model(t.run_config()) is None
+    # a trainer started again on the same runs folder knows its latest run and starts from it
+    again = TrainerLogic(config(tmp_path))
+    assert again.latest_run == (tmp_path / "runs" / "run_001").resolve()
+    assert again.status()["run"].endswith("run_001") and again._warm_model(again.run_config()) is not None
 
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
