@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -51,3 +52,10 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[TimeField, d
         raise CheckpointError(f"checkpoint {path} does not match this version of ntrl: {str(e)[:200]}") from None
     meta = {k: v for k, v in blob.items() if k != "state_dict"}
     return model.to(device).eval(), meta
+
+
+def model_settings_differ(meta: dict[str, Any], model_cfg: ModelConfig) -> list[str]:
+    """Names of the model settings (the seed aside) in which a checkpoint (``meta`` as
+    load_checkpoint returns it) differs from ``model_cfg``: its weights fit only when none do."""
+    theirs, ours = meta["run_config"]["model"], asdict(model_cfg)
+    return sorted(k for k in set(theirs) | set(ours) if k != "seed" and theirs.get(k) != ours.get(k))

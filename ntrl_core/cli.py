@@ -69,22 +69,18 @@ def _load_run(args) -> Run:
 def _init_model(source: str, dof: int, cfg: RunConfig):
     """The model of run directory or checkpoint ``source`` to train on from; its model settings
     replace cfg.model (the weights only fit the architecture they were trained with)."""
-    import dataclasses
-
-    from .checkpoint import load_checkpoint
+    from .checkpoint import load_checkpoint, model_settings_differ
     from .model.timefield import ModelConfig
 
     path = Path(source)
     model, meta = load_checkpoint(path / "checkpoint.pt" if path.is_dir() else path)
     if model.dof != dof:
         raise UsageError(f"--init {source}: its model is for {model.dof} DOF, the scene has {dof}")
-    theirs = meta["run_config"]["model"]
-    ours = dataclasses.asdict(cfg.model)
-    differ = sorted(k for k in theirs if k != "seed" and ours.get(k) != theirs[k] and k in ours)
+    differ = model_settings_differ(meta, cfg.model)
     if differ:
         print(f"ntrl train: --init keeps the model settings of {source} ({', '.join(differ)} differ "
               "from the config)", file=sys.stderr)
-    cfg.model = ModelConfig(**theirs)
+    cfg.model = ModelConfig(**meta["run_config"]["model"])
     return model
 
 

@@ -282,9 +282,7 @@ class TrainerLogic:
     def _warm_model(self, cfg):
         """The latest run's model to start from, or None (cold start: off, no run yet, a model of
         other settings, or an unreadable checkpoint)."""
-        import dataclasses
-
-        from ntrl_core.checkpoint import CheckpointError, load_checkpoint
+        from ntrl_core.checkpoint import CheckpointError, load_checkpoint, model_settings_differ
 
         run = self.latest_run
         if not self.config.warm_start or run is None:
@@ -293,9 +291,7 @@ class TrainerLogic:
             model, meta = load_checkpoint(run / "checkpoint.pt")
         except CheckpointError:
             return None
-        theirs = {k: v for k, v in meta["run_config"]["model"].items() if k != "seed"}
-        ours = {k: v for k, v in dataclasses.asdict(cfg.model).items() if k != "seed"}
-        return model if theirs == ours and model.dof == 3 else None
+        return model if model.dof == 3 and not model_settings_differ(meta, cfg.model) else None
 
     def _point_latest(self, run: Path) -> None:
         link = self.out_dir / "latest"

@@ -253,6 +253,12 @@ def test_voxel_filters_report_how_far_points_moved(seed, n, voxel):
     np.testing.assert_array_equal(c, voxel_downsample(p, voxel))
     d = cKDTree(c).query(p)[0]
     assert d.max() <= spread + 1e-12 and spread <= np.sqrt(3) * voxel
+    # and it is tight: the largest distance of a point to the mean of its own voxel, by brute force
+    groups: dict = {}
+    for q in p:
+        groups.setdefault(tuple(np.floor(q / voxel).astype(int)), []).append(q)
+    worst = max(np.linalg.norm(np.array(g) - np.mean(g, axis=0), axis=1).max() for g in groups.values())
+    assert spread == pytest.approx(worst, abs=1e-12)
     acc = CloudAccumulator(voxel)
     acc.add(p)
     assert cKDTree(acc.points()).query(p)[0].max() <= acc.spread + 1e-9
