@@ -87,13 +87,14 @@ class Run:
         speed = SpeedField(robot, cfg.speed, scene.kind)
         return cls(p, scene, robot, speed, model, cfg)
 
-    def cost_to_go(self) -> FieldCostToGo:
+    def cost_to_go(self, floor: float = 1.0) -> FieldCostToGo:
+        """The field as the planners see it: max(T, floor * |x - goal|) (FieldCostToGo)."""
         ctx = None
         if self.model.encoder is not None:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
             with torch.no_grad():
                 ctx = self.model.encode_cloud(cloud)
-        return FieldCostToGo(self.model, ctx, embed=self.embed)
+        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor)
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 100, 200)) -> float:
         """torch.compile the embedding the planners call, and compile it now for batches of
@@ -112,10 +113,11 @@ class Run:
         self.embed = fn
         return time.perf_counter() - t0
 
-    def planner(self, name: str = "mppi", robot=None) -> Planner:
+    def planner(self, name: str = "mppi", robot=None, floor: float = 1.0) -> Planner:
         """A planner over the trained field. robot: another robot with the same joints and bounds
-        (e.g. ``run.robot.with_obstacles(points)``) to plan and check against; default run.robot."""
-        return make_planner(name, robot if robot is not None else self.robot, self.speed, self.cost_to_go())
+        (e.g. ``run.robot.with_obstacles(points)``) to plan and check against; default run.robot.
+        floor: see ``cost_to_go`` (0: the field as learned)."""
+        return make_planner(name, robot if robot is not None else self.robot, self.speed, self.cost_to_go(floor))
 
 
 def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:

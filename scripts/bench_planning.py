@@ -38,12 +38,12 @@ def problems(run: Run, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(s[:n]), np.array(g[:n])
 
 
-def make_bench_planner(run: Run, name: str, fmm_grid: int | None):
+def make_bench_planner(run: Run, name: str, fmm_grid: int | None, floor: float = 1.0):
     if name == "fmm" and fmm_grid:
         from ntrl_core.planners.fmm_planner import FMMPlanner
 
         return FMMPlanner(run.robot, run.speed, n=fmm_grid)
-    return run.planner(name)
+    return run.planner(name, floor=floor)
 
 
 def run_planner(planner, starts, goals, time_limit):
@@ -79,6 +79,8 @@ def main() -> int:
     ap.add_argument("--fmm-grid", type=int, default=None, help="fast-marching grid (default 256 in 2D, 96 in 3D)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the field's embedding first "
                     "(Run.compile_inference; compile time reported, not counted in planning times)")
+    ap.add_argument("--floor", type=float, default=1.0, help="the learned planners descend max(T, floor * "
+                    "|x - goal|) (Run.cost_to_go); 0: the field as learned")
     ap.add_argument("--json")
     a = ap.parse_args()
     if a.merge:
@@ -86,7 +88,7 @@ def main() -> int:
         return 0
     torch.set_num_threads(torch.get_num_threads())
     report = {"meta": {"date": time.strftime("%Y-%m-%d"), "machine": platform.processor() or platform.machine(),
-                       "threads": torch.get_num_threads(), "torch": torch.__version__,
+                       "threads": torch.get_num_threads(), "torch": torch.__version__, "floor": a.floor,
                        "command": " ".join(sys.argv)}, "scenes": {}}
     for i, rd in enumerate(a.runs):
         run = Run.load(rd)
@@ -99,8 +101,8 @@ def main() -> int:
             extra["ntf"] = Run.load(a.ntf[i])
         if i < len(a.pntf):
             extra["pntf"] = Run.load(a.pntf[i])
-        jobs = [(p, make_bench_planner(run, p, a.fmm_grid)) for p in a.planners]
-        jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go())) for k, r in extra.items()]
+        jobs = [(p, make_bench_planner(run, p, a.fmm_grid, a.floor)) for p in a.planners]
+        jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go(a.floor))) for k, r in extra.items()]
         results = {}
         for name, planner in jobs:
             t0 = time.perf_counter()
@@ -113,7 +115,7 @@ def main() -> int:
                   f"  median {1e3 * sm['median_time_s']:8.2f} ms"
                   f"  mean length {sm['mean_length'] * run.scene.scale:7.3f}  solved by {sm['solved_by']}", flush=True)
         if "mppi" in a.planners:
-            planner = run.planner("mppi")
+            planner = run.planner("mppi", floor=a.floor)
             t0 = time.perf_counter()
             res = planner.plan_batch(starts, goals, a.time_limit)
             dt = time.perf_counter() - t0

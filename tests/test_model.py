@@ -160,3 +160,33 @@ def test_compiled_inference_matches_eager():
     torch.testing.assert_close(fast.time(x), t_eager, rtol=1e-4, atol=1e-5)
     fast.keep_goals(torch.tensor([True]))
     torch.testing.assert_close(fast.time(x[:, :5]), t_eager[:, :5], rtol=1e-4, atol=1e-5)
+
+
+def test_the_planners_cost_is_never_below_the_straight_line_time():
+    from pathlib import Path
+
+    from ntrl_core.run import Run
+
+    run = Run.load(Path(__file__).resolve().parent.parent / "pretrained" / "c3d_4")
+    gen = torch.Generator().manual_seed(0)
+    g = torch.rand(4, 3, generator=gen) - 0.5
+    x = 0.6 * (torch.rand(4, 200, 3, generator=gen) - 0.5)
+    raw, floored = run.cost_to_go(floor=0.0), run.cost_to_go()
+    raw.set_goals(g)
+    floored.set_goals(g)
+    t_raw, t = raw.time(x), floored.time(x)
+    line = (x - g[:, None]).norm(dim=-1)
+    assert bool((t_raw < line - 1e-3).any())  # this field does fall below it (spurious minima)
+    assert bool((t >= line - 1e-6).all())
+    torch.testing.assert_close(t, torch.maximum(t_raw, line))
+    # time_and_grad: the same values, and the gradient of whichever bound is active
+    xs, gs = x.reshape(-1, 3), g.repeat_interleave(x.shape[1], dim=0)
+    floored.set_goals(gs)
+    raw.set_goals(gs)
+    tv, gv = floored.time_and_grad(xs)
+    torch.testing.assert_close(tv, t.reshape(-1), rtol=1e-4, atol=1e-5)
+    _, g_raw = raw.time_and_grad(xs)
+    below = t_raw.reshape(-1) < line.reshape(-1)
+    assert 0 < int(below.sum()) < len(below)
+    unit = (xs - gs) / line.reshape(-1, 1)
+    torch.testing.assert_close(gv, torch.where(below[:, None], unit, g_raw))

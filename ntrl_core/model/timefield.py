@@ -156,14 +156,21 @@ class TimeField(nn.Module):
 
 
 class FieldCostToGo:
-    """A trained TimeField as the planners' CostToGo: the goals' embeddings are computed once."""
+    """A trained TimeField as the planners' CostToGo: the goals' embeddings are computed once.
 
-    def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None) -> None:
+    Planners see max(T, floor * |x - goal|). The speed never exceeds 1 in unit coordinates, so
+    the true travel time is never below the straight-line distance. Where a learned T falls below
+    it (as its spurious minima in open space typically do), planners get the straight-line time
+    instead, whose descent leads towards the goal. floor = 0 gives the field as learned.
+    """
+
+    def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None, floor: float = 1.0) -> None:
         """embed: a stand-in for model.embed with its signature (e.g. a compiled one)."""
         self.model = model.eval()
         self.dof = model.dof
         self.ctx = ctx
         self.embed = embed or model.embed
+        self.floor = float(floor)
         self.goals: Tensor | None = None
         self.fg: Tensor | None = None
 
@@ -181,7 +188,10 @@ class FieldCostToGo:
         p, k, d = x.shape
         fx = self.embed(x.reshape(p * k, d).float(), self.ctx).reshape(p, k, -1)
         g = self.goals[:, None, :].expand(p, k, d)
-        return self.model.time_from_embeddings(x, g, fx, self.fg[:, None, :].expand_as(fx))
+        t = self.model.time_from_embeddings(x, g, fx, self.fg[:, None, :].expand_as(fx))
+        if self.floor > 0:
+            t = torch.maximum(t, self.floor * (x.float() - g).norm(dim=-1))
+        return t
 
     def time_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         m = self.model
@@ -193,6 +203,16 @@ class FieldCostToGo:
                 g = torch.einsum("bkf,bf->bk", tf, gx)
                 if m.cfg.euclidean_prior:
                     t, g, _ = m._add_prior(x, self.goals, t, g, g)
-                return t, g
+                return self._floored(x, t, g)
         t, gs, _ = m.time_and_grad_autograd(x, self.goals, self.ctx)
-        return t.detach(), gs.detach()
+        return self._floored(x, t.detach(), gs.detach())
+
+    def _floored(self, x: Tensor, t: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+        """max(T, floor * |x - goal|) and its gradient. x: (P, dof); t: (P,); g: (P, dof)."""
+        if self.floor <= 0:
+            return t, g
+        d = x - self.goals
+        n = d.norm(dim=-1)
+        below = self.floor * n > t
+        g_line = self.floor * d / n.clamp_min(1e-12)[:, None]
+        return torch.where(below, self.floor * n, t), torch.where(below[:, None], g_line, g)
