@@ -1,6 +1,6 @@
 """The batched march from both ends: a problem the forward march cannot solve is solved
 backwards, heads that meet are joined, and the reverse problems start late enough that the
-easy problems never pay for them."""
+easy problems never pay for them. (Frozen marches here are stuck on purpose: stall escapes off.)"""
 from __future__ import annotations
 
 import numpy as np
@@ -51,7 +51,7 @@ def run(start, goal, cfg: MarchConfig, stepper: Stepper, frozen_forward: bool):
 
 def test_reverse_march_solves_what_the_forward_one_cannot() -> None:
     s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
-    cfg = MarchConfig(max_iters=60, connect_radius=0.1, reverse_after=5)
+    cfg = MarchConfig(max_iters=60, connect_radius=0.1, reverse_after=5, stall_window=0)
     (r,) = run(s, g, cfg, Stepper(), frozen_forward=True)
     assert r.success and r.info["direction"] == "backward"
     np.testing.assert_allclose(r.path[0], s)
@@ -83,7 +83,7 @@ def test_reverse_problems_wait_for_their_turn() -> None:
     # three problems: two are solved in a few steps, one only backwards
     S = np.array([[-0.4, 0.0], [-0.1, 0.2], [0.0, -0.3]])
     G = np.array([[0.4, 0.0], [0.05, 0.2], [0.1, -0.3]])
-    cfg = MarchConfig(max_iters=80, connect_radius=0.06, reverse_after=6)
+    cfg = MarchConfig(max_iters=80, connect_radius=0.06, reverse_after=6, stall_window=0)
     st = Stepper()
     rob = free_robot()
 
@@ -107,7 +107,7 @@ def test_reverse_problems_wait_for_their_turn() -> None:
 
 def test_failure_reports_the_forward_path() -> None:
     s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
-    cfg = MarchConfig(max_iters=20, connect_radius=0.01, reverse_after=0)
+    cfg = MarchConfig(max_iters=20, connect_radius=0.01, reverse_after=0, stall_window=0)
     st = Stepper()
 
     def init_state(S2, G2):
@@ -117,3 +117,42 @@ def test_failure_reports_the_forward_path() -> None:
                          init_state, cfg, None)
     assert not r.success and r.info["direction"] == "none"
     np.testing.assert_allclose(r.path[0], s)
+
+
+class WellCost(EuclideanCostToGo):
+    """The free-space field with a spurious well: a local minimum at about (-0.2, 0) for goals
+    on the far side, like the ones learned fields have."""
+
+    def _T(self, x, g):
+        w = torch.tensor([-0.2, 0.0], dtype=x.dtype)
+        return (x - g).norm(dim=-1) - 0.25 * torch.exp(-((x - w) ** 2).sum(-1) / 0.12**2)
+
+    def time(self, x):
+        return self._T(x, self.goals[:, None, :])
+
+    def time_and_grad(self, x):
+        with torch.enable_grad():
+            xx = x.detach().clone().requires_grad_(True)
+            T = self._T(xx, self.goals)
+            (gr,) = torch.autograd.grad(T.sum(), xx)
+        return T.detach(), gr
+
+
+def test_a_stalled_head_escapes_a_local_minimum() -> None:
+    from ntrl_core.planners import GradientConfig, GradientPlanner, MPPIConfig, MPPIPlanner
+
+    rob = free_robot()
+    s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
+    for make in (lambda m: GradientPlanner(rob, WellCost(2), GradientConfig(march=m)),
+                 # short steps: MPPI's rollouts (5 steps) then see no way out of the well either
+                 lambda m: MPPIPlanner(rob, WellCost(2), MPPIConfig(max_step=0.02, march=m))):
+        # straight joins only near the goal, one way: the well is in the way
+        trapped = make(MarchConfig(max_iters=150, connect_radius=0.05, bidirectional=False, stall_window=0))
+        r0 = trapped.plan(s, g)
+        assert not r0.success
+        assert np.linalg.norm(r0.path[-1] - np.array([-0.2, 0.0])) < 0.05  # stuck in the well
+        freed = make(MarchConfig(max_iters=150, connect_radius=0.05, bidirectional=False))
+        r = freed.plan(s, g)
+        assert r.success, r.error
+        np.testing.assert_allclose(r.path[-1], g)
+        assert validate_path(rob, r.path).valid

@@ -3,9 +3,12 @@
 ``march`` is the loop both field planners run: all problems advance together, one batched step
 per iteration; each iteration also tries to join the goal with a straight segment that the
 (torch) clearance certifies, and finished problems leave the batch so the cost does not grow.
+A head that stops making way (a local minimum of the learned field) jumps, along a certified
+segment, to a nearby point of lower T.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -125,7 +128,8 @@ class MarchConfig:
     #: try the straight join to the goal only within this distance (inf: always)
     connect_radius: float = math.inf
     #: clearance samples along a join; a join counts when every sample's clearance exceeds
-    #: max(connect_margin, half the sample spacing), which certifies it for an L=1 robot
+    #: connect_margin plus half the sample spacing (times L), which keeps connect_margin along the
+    #: whole segment (a bare half spacing would certify it, but let it graze an obstacle)
     connect_samples: int = 32
     connect_margin: float = 2e-3
     #: march from both ends (T is symmetric, so the same field serves the reverse problem) and
@@ -134,6 +138,16 @@ class MarchConfig:
     #: the reverse problem starts after this many iterations, so that the many problems the
     #: forward march solves at once cost nothing extra
     reverse_after: int = 10
+    #: a head whose net move over stall_window iterations is below stall_distance or below
+    #: stall_ratio of the way it travelled (it stopped, or it oscillates) sits in a local minimum
+    #: of the field; it then jumps, along a certified straight segment, to the point of lowest T
+    #: among escape_samples random points within escape_radius, if that is lower than its own T
+    #: (stall_window 0: never)
+    stall_window: int = 10
+    stall_distance: float = 0.02
+    stall_ratio: float = 0.25
+    escape_samples: int = 64
+    escape_radius: float = 0.4
     #: clearance below which a rollout / step is penalised or refused
     margin: float = 2e-3
     dtype: torch.dtype = torch.float32
@@ -160,7 +174,7 @@ def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig) -> tuple[Te
     c = clearance_of(robot, pts)
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
     half = (g - x).norm(dim=-1) / (2 * (n - 1))
-    need = torch.clamp(half * L, min=cfg.connect_margin)
+    need = half * L + cfg.connect_margin
     near = (g - x).norm(dim=-1) <= cfg.connect_radius
     return near & (c > need[:, None]).all(dim=1), c[:, 0]
 
@@ -220,6 +234,11 @@ def march(
     lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
     hi = torch.as_tensor(robot.upper, dtype=dt, device=dev)
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    # where each problem was when its stall window began, how many steps ago, and how far it
+    # travelled since (by problem id)
+    anchor, age = X0.clone(), torch.zeros(P, dtype=torch.long, device=dev)
+    travel = torch.zeros(P, dtype=dt, device=dev)
+    gen = torch.Generator(device=dev).manual_seed(0)
     # no_grad, not inference_mode: goal embeddings made here may enter a gradient step later
     with torch.no_grad():
         for it in range(cfg.max_iters + 1):
@@ -244,7 +263,11 @@ def march(
                 idx, x, g, state, c = _wake(robot, sleeping, idx, x, g, state, c, X0, G, part)
                 sleeping = None
                 cost.set_goals(g)
-            x = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
+            x_new = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
+            if cfg.stall_window > 0:
+                travel[idx] += (x_new - x).norm(dim=-1)
+                x_new = _escape_stalls(robot, cost, x, x_new, g, idx, anchor, age, travel, cfg, gen, lo, hi)
+            x = x_new
             rec_idx.append(idx)
             rec_x.append(x)
     seconds[~(reached | met)] = time.perf_counter() - t0
@@ -264,6 +287,55 @@ def march(
             path = np.concatenate([path, goals[p][None]], axis=0)
         paths.append(path)
     return paths, reached, counts, seconds, met
+
+
+def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Tensor, idx: Tensor,
+                   anchor: Tensor, age: Tensor, travel: Tensor, cfg: MarchConfig, gen: torch.Generator,
+                   lo: Tensor, hi: Tensor) -> Tensor:
+    """The heads after this iteration: x_new (A, dof), except that a head that stalled jumps out
+    of its local minimum instead (see MarchConfig), along a segment certified from its
+    position x (A, dof) before the step (the last state of its path).
+
+    anchor (P, dof), age (P,), travel (P,) are indexed by problem id idx (A,) and updated in place.
+    The cost's goals are swapped to the stalled problems' for one call and then restored.
+    """
+    age[idx] += 1
+    due = age[idx] >= cfg.stall_window
+    if not bool(due.any()):
+        return x_new
+    d_idx = idx[due]
+    net = (x_new[due] - anchor[d_idx]).norm(dim=-1)
+    stalled = (net < cfg.stall_distance) | (net < cfg.stall_ratio * travel[d_idx])
+    age[d_idx] = 0
+    anchor[d_idx] = x_new[due]
+    travel[d_idx] = 0.0
+    if not bool(stalled.any()):
+        return x_new
+    rows = torch.nonzero(due).squeeze(1)[stalled]  # positions among the active problems
+    h, gs = x[rows], g[rows]
+    R, dof = h.shape
+    M = cfg.escape_samples
+    u = torch.randn((R, M, dof), generator=gen, dtype=x.dtype, device=x.device)
+    u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    rad = cfg.escape_radius * torch.rand((R, M, 1), generator=gen, dtype=x.dtype, device=x.device).sqrt()
+    cand = torch.cat([h[:, None], torch.minimum(torch.maximum(h[:, None] + rad * u, lo), hi)], dim=1)
+    cost.set_goals(gs)
+    try:
+        T = torch.nan_to_num(cost.time(cand), nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
+    finally:
+        cost.set_goals(g)
+    ok, _ = joins_goal(robot, h.repeat_interleave(M, dim=0), cand[:, 1:].reshape(R * M, dof),
+                       dataclasses.replace(cfg, connect_radius=math.inf))
+    T_c = torch.where(ok.reshape(R, M), T[:, 1:], torch.full_like(T[:, 1:], math.inf))
+    best = T_c.argmin(dim=1)
+    better = T_c.gather(1, best[:, None])[:, 0] < T[:, 0]
+    if not bool(better.any()):
+        return x_new
+    x_new = x_new.clone()
+    jump = rows[better]
+    x_new[jump] = cand[better, 1 + best[better]]
+    anchor[idx[jump]] = x_new[jump]
+    return x_new
 
 
 def _keep_goals(cost: CostToGo, keep: Tensor, g: Tensor) -> None:
