@@ -49,24 +49,28 @@ def validate_path(
         ok = c > min_clearance
         return Validation(ok, -1 if ok else 0, c, "" if ok else "point in collision")
     seg_len = np.linalg.norm(b - a, axis=1)
-    t = np.zeros(len(a))  # distance travelled along each segment
+    u = (b - a) / np.maximum(seg_len, 1e-300)[:, None]
+    # trace each segment from both ends: half the rounds of a one-way walk
+    tf = np.zeros(len(a))  # certified from a
+    tb = np.zeros(len(a))  # certified from b
     active = np.ones(len(a), dtype=bool)
     checks = 0
     while active.any():
         idx = np.nonzero(active)[0]
-        frac = np.where(seg_len[idx] > 0, t[idx] / np.maximum(seg_len[idx], 1e-300), 0.0)
-        q = a[idx] + frac[:, None] * (b[idx] - a[idx])
+        q = np.concatenate([a[idx] + tf[idx, None] * u[idx], b[idx] - tb[idx, None] * u[idx]])
         c = robot.exact_clearance(q)
-        checks += len(idx)
+        checks += len(q)
         lowest = min(lowest, float(c.min()))
-        bad = c <= min_clearance
+        cf, cb = c[: len(idx)], c[len(idx):]
+        bad = (cf <= min_clearance) | (cb <= min_clearance)
         if bad.any():
             seg = int(idx[np.argmax(bad)])
             return Validation(False, seg, lowest, f"collision on segment {seg}")
-        done_now = t[idx] >= seg_len[idx]
-        t[idx] = np.minimum(t[idx] + c / L, seg_len[idx])
-        # a segment is finished after its end point itself has been checked
-        active[idx[done_now]] = False
+        tf[idx] += cf / L
+        tb[idx] += cb / L
+        # both end points are checked in the first round; a segment is done once the two
+        # certified stretches overlap
+        active[idx[tf[idx] + tb[idx] >= seg_len[idx]]] = False
         if checks > max_checks:
             return Validation(False, -1, lowest, "validation budget exceeded (path hugs obstacles)")
     return Validation(True, -1, lowest, "")

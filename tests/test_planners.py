@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from ntrl_core.planners import (
@@ -314,6 +314,25 @@ def test_segments_clear_matches_validate() -> None:
     ok = segments_clear(rob, a, b, 1e-6, max_rounds=2000)
     ref = np.array([validate_path(rob, np.stack([p, q])).valid for p, q in zip(a, b)])
     assert (ok == ref).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(-0.49, 0.49), st.floats(-0.49, 0.49)), min_size=1, max_size=6))
+def test_validate_path_is_exact_around_a_disc(pts) -> None:
+    # the disc is convex and the walls are planes, so the least clearance along a segment is at
+    # the point nearest the disc's centre or at an end point: the exact answer to compare with
+    rob = disc_robot()
+    path = np.array(pts, dtype=np.float64)
+    a, b = (path[:-1], path[1:]) if len(path) > 1 else (path, path)
+    d = b - a
+    t = np.clip(-(a * d).sum(1) / np.maximum((d * d).sum(1), 1e-300), 0.0, 1.0)
+    near = a + t[:, None] * d
+    least = min(rob.exact_clearance(near).min(), rob.exact_clearance(path).min())
+    assume(abs(least - 1e-6) > 1e-4)
+    v = validate_path(rob, path)
+    assert v.valid == (least > 1e-6)
+    if v.valid:
+        assert v.min_clearance >= least - 1e-12
 
 
 @settings(max_examples=40, deadline=None)

@@ -54,17 +54,17 @@ class PirateTrunk(nn.Module):
         return torch.sigmoid(0.1 * self.alpha_logit)
 
     def forward(self, x: Tensor) -> Tensor:
+        # fused element-wise ops (addcmul, lerp): planners call this on small batches, where
+        # each op's dispatch costs as much as its arithmetic
         u = torch.sin(self.gate_u(x))
         v = torch.sin(self.gate_v(x))
+        d = u - v
         h = self.inp(x)
         alpha = self._alpha()
         for i, (l1, l2, l3) in enumerate(self.layers):
-            f = torch.sin(l1(h))
-            z = v + f * (u - v)
-            g = torch.sin(l2(z))
-            z = v + g * (u - v)
-            y = torch.sin(l3(z))
-            h = alpha[i] * y + (1 - alpha[i]) * h
+            z = torch.addcmul(v, torch.sin(l1(h)), d)
+            z = torch.addcmul(v, torch.sin(l2(z)), d)
+            h = torch.lerp(h, torch.sin(l3(z)), alpha[i])
         return self.out(h)
 
     def forward_tangent(self, x: Tensor, tx: Tensor) -> tuple[Tensor, Tensor]:

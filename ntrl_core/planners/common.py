@@ -234,10 +234,9 @@ def march(
     lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
     hi = torch.as_tensor(robot.upper, dtype=dt, device=dev)
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    # where each problem was when its stall window began, how many steps ago, and how far it
-    # travelled since (by problem id)
-    anchor, age = X0.clone(), torch.zeros(P, dtype=torch.long, device=dev)
-    travel = torch.zeros(P, dtype=dt, device=dev)
+    # where each problem was when the stall window began and how far it travelled since (by
+    # problem id; a reverse problem woken in mid-window starts from its start)
+    anchor, travel = X0.clone(), torch.zeros(P, dtype=dt, device=dev)
     gen = torch.Generator(device=dev).manual_seed(0)
     # no_grad, not inference_mode: goal embeddings made here may enter a gradient step later
     with torch.no_grad():
@@ -266,7 +265,8 @@ def march(
             x_new = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
             if cfg.stall_window > 0:
                 travel[idx] += (x_new - x).norm(dim=-1)
-                x_new = _escape_stalls(robot, cost, x, x_new, g, idx, anchor, age, travel, cfg, gen, lo, hi)
+                if (it + 1) % cfg.stall_window == 0:
+                    x_new = _escape_stalls(robot, cost, x, x_new, g, idx, anchor, travel, cfg, gen, lo, hi)
             x = x_new
             rec_idx.append(idx)
             rec_x.append(x)
@@ -290,28 +290,22 @@ def march(
 
 
 def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Tensor, idx: Tensor,
-                   anchor: Tensor, age: Tensor, travel: Tensor, cfg: MarchConfig, gen: torch.Generator,
+                   anchor: Tensor, travel: Tensor, cfg: MarchConfig, gen: torch.Generator,
                    lo: Tensor, hi: Tensor) -> Tensor:
-    """The heads after this iteration: x_new (A, dof), except that a head that stalled jumps out
-    of its local minimum instead (see MarchConfig), along a segment certified from its
-    position x (A, dof) before the step (the last state of its path).
+    """At the end of a stall window: the heads after this iteration, x_new (A, dof), except that a
+    head that stalled jumps out of its local minimum instead (see MarchConfig), along a segment
+    certified from its position x (A, dof) before the step (the last state of its path).
 
-    anchor (P, dof), age (P,), travel (P,) are indexed by problem id idx (A,) and updated in place.
-    The cost's goals are swapped to the stalled problems' for one call and then restored.
+    anchor (P, dof), travel (P,) are indexed by problem id idx (A,) and updated in place. The
+    cost's goals are swapped to the stalled problems' for one call and then restored.
     """
-    age[idx] += 1
-    due = age[idx] >= cfg.stall_window
-    if not bool(due.any()):
-        return x_new
-    d_idx = idx[due]
-    net = (x_new[due] - anchor[d_idx]).norm(dim=-1)
-    stalled = (net < cfg.stall_distance) | (net < cfg.stall_ratio * travel[d_idx])
-    age[d_idx] = 0
-    anchor[d_idx] = x_new[due]
-    travel[d_idx] = 0.0
+    net = (x_new - anchor[idx]).norm(dim=-1)
+    stalled = (net < cfg.stall_distance) | (net < cfg.stall_ratio * travel[idx])
+    anchor[idx] = x_new
+    travel[idx] = 0.0
     if not bool(stalled.any()):
         return x_new
-    rows = torch.nonzero(due).squeeze(1)[stalled]  # positions among the active problems
+    rows = torch.nonzero(stalled).squeeze(1)  # positions among the active problems
     h, gs = x[rows], g[rows]
     R, dof = h.shape
     M = cfg.escape_samples

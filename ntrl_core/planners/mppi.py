@@ -26,9 +26,13 @@ from .shortcut import ShortcutConfig
 
 @dataclass
 class MPPIConfig:
-    """MPPI settings, unit coordinates. The demo used K=50, H=5, sigma=max_step=0.015, 200 iters."""
+    """MPPI settings, unit coordinates. The demo used K=50, H=5, sigma=max_step=0.015, 200 iters.
 
-    samples: int = 50  # K
+    K=32 and a zero initial mean: on 300 unseen problems per scene (c3d_0, c3d_3, c3d_4, two
+    indoor plans) as many successes as K=50 and the gradient start, 10-20 % less time each.
+    """
+
+    samples: int = 32  # K
     horizon: int = 5  # H
     #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration
     max_step: float = 0.1
@@ -47,7 +51,7 @@ class MPPIConfig:
     #: None: no shortcutting
     shortcut: ShortcutConfig | None = field(default_factory=ShortcutConfig)
     #: start the mean along -grad T (one time_and_grad call) instead of zeros
-    grad_init: bool = True
+    grad_init: bool = False
     #: seconds per batch when plan_batch gets no time limit
     time_limit: float = 5.0
     seed: int = 0
