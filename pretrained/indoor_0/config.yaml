@@ -38,10 +38,10 @@ samples:
   seed: 0
   cache_dir: null
 train:
-  epochs: 250
+  epochs: 150
   batch_size: 2000
   steps_per_epoch: 5
-  lr: 0.004
+  lr: 0.001
   lr_schedule: cosine
   lr_final_ratio: 0.05
   weight_decay: 0.1
@@ -56,4 +56,4 @@ train:
   eval_every: 50
   eval_grid: 48
   target_rel_error: null
-  time_budget_s: 720
+  time_budget_s: null
