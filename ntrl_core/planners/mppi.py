@@ -28,8 +28,9 @@ from .shortcut import ShortcutConfig
 class MPPIConfig:
     """MPPI settings, unit coordinates. The demo used K=50, H=5, sigma=max_step=0.015, 200 iters.
 
-    K=32 and a zero initial mean: on 300 unseen problems per scene (c3d_0, c3d_3, c3d_4, two
-    indoor plans) as many successes as K=50 and the gradient start, 10-20 % less time each.
+    K=32 instead of 50: as many successes on 300 unseen problems per scene (c3d_0, c3d_1, c3d_3,
+    c3d_4, two indoor plans), 10-20 % less time. A zero initial mean instead of -grad T: as many
+    successes on c3d_0 and c3d_4, one model call less per problem (docs/RESULTS.md 2c).
     """
 
     samples: int = 32  # K
