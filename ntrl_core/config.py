@@ -79,10 +79,7 @@ class RunConfig:
             unknown = sorted(set(vals) - names)
             if unknown:
                 raise ConfigError(f"unknown key(s) in config section {f.name!r}: {', '.join(unknown)}")
-            try:
-                out[f.name] = dataclasses.replace(section, **vals)
-            except ValueError as e:
-                raise ConfigError(f"config section {f.name!r}: {e}") from None
+            out[f.name] = dataclasses.replace(section, **vals)
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ConfigError(f"unknown config section(s): {', '.join(unknown)}")

@@ -28,9 +28,6 @@ class Batch:
         return Batch(*(getattr(self, k).to(device) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
 
 
-EIKONAL_FORMS = ("sqrt", "log", "linear", "upper")
-
-
 @dataclass
 class LossConfig:
     eikonal: bool = True
@@ -46,30 +43,6 @@ class LossConfig:
     viscosity: float = 0.0
     #: the normal term's weight is (normal_offset - S*): 1.001 in the demo, so it never vanishes
     normal_offset: float = 1.001
-    #: how the Eikonal residual e = S* |grad T| is penalised: "sqrt" (sqrt(e) - 1)^2 (the demo),
-    #: "log" (log e)^2, "linear" (e - 1)^2
-    eikonal_form: str = "sqrt"
-    #: weight of a term that pushes T up on every pair, w_push exp(-T / push_scale) (0 = off;
-    #: not in the paper). Positive, so the demo's loss normalisation and rollback still work.
-    w_push: float = 0.0
-    push_scale: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.eikonal_form not in EIKONAL_FORMS:
-            raise ValueError(f"eikonal_form must be one of {', '.join(EIKONAL_FORMS)}, got {self.eikonal_form!r}")
-
-
-def _eikonal_penalty(e: Tensor, form: str) -> Tensor:
-    """e = S* |grad T| (B,) -> penalty (B,), zero at e = 1."""
-    if form == "sqrt":
-        return (torch.sqrt(e + 1e-12) - 1) ** 2
-    if form == "log":
-        return torch.log(e.clamp_min(1e-6)) ** 2
-    if form == "linear":
-        return (e - 1) ** 2
-    if form == "upper":
-        return torch.relu(e - 1) ** 2
-    raise ValueError(f"eikonal_form must be one of {', '.join(EIKONAL_FORMS)}, got {form!r}")
 
 
 def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: float = 1e-2) -> Tensor:
@@ -104,7 +77,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             eg = (batch.sg * (ngg - cfg.viscosity * lap_g)).clamp_min(1e-8)
         else:
             es, eg = batch.ss * ngs, batch.sg * ngg
-        le = _eikonal_penalty(es, cfg.eikonal_form) + _eikonal_penalty(eg, cfg.eikonal_form)
+        le = (torch.sqrt(es + 1e-12) - 1) ** 2 + (torch.sqrt(eg + 1e-12) - 1) ** 2
         parts["eikonal"] = le
         total = total + cfg.w_eikonal * le
 
@@ -135,11 +108,6 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
     if cfg.causality:
         # a weight, not a target: without the detach the optimiser would just inflate T
         total = total * torch.exp(-cfg.lambda_c * t.detach())
-
-    if cfg.w_push > 0:
-        # the true T is the largest field whose gradient obeys |grad T| <= 1 / S*: pushing T up
-        # against L_E unfolds fields that map far-apart corridors close together
-        total = total + cfg.w_push * torch.exp(-t / cfg.push_scale)
 
     logs = {k: v.detach().mean() for k, v in parts.items()}
     logs["T_mean"] = t.detach().mean()

@@ -45,6 +45,10 @@ class SpeedField:
         self.cfg = cfg.resolved(kind)
         if not (0 < self.cfg.d_min < self.cfg.d_max):
             raise ValueError(f"need 0 < d_min < d_max, got {self.cfg.d_min}, {self.cfg.d_max}")
+        if not self.s_min > 0:
+            # the reshaping a s^2 (2 - s)^2 + 1 - a dips below zero for small s when a > 1
+            raise ValueError(f"speed at d_min is {self.s_min:.3g}, not positive: raise d_min / d_max "
+                             f"(now {self.cfg.d_min / self.cfg.d_max:.3g}) or lower reshape_a")
 
     @property
     def s_min(self) -> float:

@@ -63,25 +63,6 @@ def test_wrong_speed_is_penalised_by_eikonal_and_td():
     assert float(logs["td"]) == pytest.approx(2 * 0.02**2, rel=0.05)
 
 
-@pytest.mark.parametrize("form, per_end", [
-    ("sqrt", lambda e: (e**0.5 - 1) ** 2),
-    ("log", lambda e: np.log(e) ** 2),
-    ("linear", lambda e: (e - 1) ** 2),
-])
-@pytest.mark.parametrize("k", [0.1, 2.0])
-def test_eikonal_forms_penalise_the_residual_as_documented(form, per_end, k):
-    cfg = LossConfig(td=False, normal=False, causality=False, eikonal_form=form)
-    _, logs = ntrl_loss(ScaledEuclid(k), _free_batch(), cfg, LO, HI)
-    assert float(logs["eikonal"]) == pytest.approx(2 * per_end(k), rel=1e-9)
-    _, exact = ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI)
-    assert float(exact["eikonal"]) < 1e-12
-
-
-def test_unknown_eikonal_form_is_a_config_error():
-    with pytest.raises(ConfigError, match="eikonal_form"):
-        RunConfig.from_dict({"loss": {"eikonal_form": "cubic"}})
-
-
 def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal():
     b = _free_batch()
     d = b.qs - b.qg
