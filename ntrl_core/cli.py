@@ -125,11 +125,19 @@ def cmd_train(args) -> int:
     t_samples = time.perf_counter() - t0
     goals = default_eval_goals(robot)
     evaluator = (lambda m: fmm_error(m, robot, speed, goals, cfg.train.eval_grid)) if cfg.train.eval_every else None
-    (out / "log.jsonl").unlink(missing_ok=True)
     meta = {"scene": str(scene_copy.relative_to(out)), "kind": scene.kind, "dof": robot.dof,
             "status": "training", "sample_time_s": round(t_samples, 3)}
+    log = out / "log.jsonl"
     if init is not None:
         meta["init_from"] = str(Path(args.init).resolve())
+        if log.is_file() and Path(args.init).resolve() in (out.resolve(), (out / "checkpoint.pt").resolve()):
+            # continuing a run in place: its history stays beside the new log, not deleted
+            n = 1
+            while (out / f"log.{n}.jsonl").exists():
+                n += 1
+            log.rename(out / f"log.{n}.jsonl")
+            meta["earlier_logs"] = sorted(p.name for p in out.glob("log.*.jsonl"))
+    log.unlink(missing_ok=True)
     # written first so that a run can be inspected (plan, plot) while it trains
     (out / "run.json").write_text(json.dumps(meta, indent=2))
     t1 = time.perf_counter()

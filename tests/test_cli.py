@@ -65,6 +65,21 @@ def test_train_init_starts_from_a_run(run, capsys, tmp_path):
     assert not (tmp_path / "x").exists()  # nothing written before the input was checked
 
 
+def test_train_init_in_place_keeps_the_earlier_log(run, tmp_path):
+    import shutil
+
+    r = tmp_path / "again"
+    shutil.copytree(run / "run", r)
+    before = (r / "log.jsonl").read_text()
+    for n in (1, 2):
+        rc = main(["train", str(run / "scene.yaml"), "--out", str(r), "--config", str(run / "tiny.yaml"),
+                   "--init", str(r), "--epochs", "1", "--quiet"])
+        assert rc == 0
+        assert len((r / "log.jsonl").read_text().splitlines()) == 1  # this run's epochs only
+        assert json.loads((r / "run.json").read_text())["earlier_logs"] == [f"log.{i}.jsonl" for i in range(1, n + 1)]
+    assert (r / "log.1.jsonl").read_text() == before
+
+
 def test_field_follows_the_grid_convention(run, capsys):
     t, s = run / "T.npy", run / "S.npy"
     assert main(["field", str(run / "run"), "--goal", "0.5", "1.0", "--grid", "20", "--out", str(t),
