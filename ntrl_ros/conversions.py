@@ -246,22 +246,23 @@ def voxel_centers(keys: np.ndarray, voxel: float) -> np.ndarray:
     return (i + 0.5) * voxel
 
 
-def voxel_downsample(points: np.ndarray, voxel: float, spread: bool = False):
-    """(N, 3) -> (M, 3): the centroid of the points in each occupied voxel, M <= N.
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N, 3) -> (M, 3): the centroid of the points in each occupied voxel, M <= N."""
+    return voxel_downsample_with_spread(points, voxel)[0]
 
-    spread: also return the largest distance of a point to its voxel's centroid (a float), so
-    that balls of radius r + spread at the centroids cover every ball of radius r at the points.
-    """
+
+def voxel_downsample_with_spread(points: np.ndarray, voxel: float) -> tuple[np.ndarray, float]:
+    """(N, 3) -> (centroids (M, 3), spread): spread is the largest distance of a point to its
+    voxel's centroid, so that balls of radius r + spread at the centroids cover every ball of
+    radius r at the points."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) == 0:
-        return (np.zeros((0, 3)), 0.0) if spread else np.zeros((0, 3))
+        return np.zeros((0, 3)), 0.0
     keys, inv = np.unique(voxel_keys(p, voxel), return_inverse=True)
     inv = inv.reshape(-1)
     counts = np.bincount(inv, minlength=len(keys)).astype(np.float64)
     sums = np.stack([np.bincount(inv, weights=p[:, j], minlength=len(keys)) for j in range(3)], axis=1)
     c = sums / counts[:, None]
-    if not spread:
-        return c
     return c, float(np.sqrt(((p - c[inv]) ** 2).sum(axis=1).max()))
 
 

@@ -22,7 +22,13 @@ from ntrl_core.planners.base import Planner
 from ntrl_core.run import PLANNERS
 from ntrl_core.validate import validate_path
 
-from .conversions import crop_to_bounds, duration_msg, joint_positions, pointcloud2_to_xyz, voxel_downsample
+from .conversions import (
+    crop_to_bounds,
+    duration_msg,
+    joint_positions,
+    pointcloud2_to_xyz,
+    voxel_downsample_with_spread,
+)
 from .interfaces import MsgFactory
 
 RESPONSE_TYPE = "ntrl_msgs/srv/PlanPath_Response"
@@ -347,7 +353,7 @@ class PlanService:
             q = q[crop_to_bounds(q[:, : base.dof], base.from_unit(base.lower), base.from_unit(base.upper),
                                  mask=True)]
             if cfg.obstacle_voxel > 0 and len(q):
-                q, moved = voxel_downsample(q, cfg.obstacle_voxel, spread=True)
+                q, moved = voxel_downsample_with_spread(q, cfg.obstacle_voxel)
                 spread += moved
             q = q[:, : base.dof]
             radius = cfg.obstacle_radius if cfg.obstacle_radius is not None else (cfg.obstacle_voxel or None)

@@ -20,6 +20,7 @@ from ntrl_ros.conversions import (
     seconds,
     split_seconds,
     voxel_downsample,
+    voxel_downsample_with_spread,
     xyz_to_pointcloud2,
 )
 from ntrl_ros.interfaces import typestore
@@ -249,7 +250,7 @@ def test_voxel_filters_report_how_far_points_moved(seed, n, voxel):
     from scipy.spatial import cKDTree
 
     p = np.random.default_rng(seed).uniform(-1, 1, (n, 3)).astype(np.float32).astype(np.float64)
-    c, spread = voxel_downsample(p, voxel, spread=True)
+    c, spread = voxel_downsample_with_spread(p, voxel)
     np.testing.assert_array_equal(c, voxel_downsample(p, voxel))
     d = cKDTree(c).query(p)[0]
     assert d.max() <= spread + 1e-12 and spread <= np.sqrt(3) * voxel
