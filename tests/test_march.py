@@ -156,3 +156,32 @@ def test_a_stalled_head_escapes_a_local_minimum() -> None:
         assert r.success, r.error
         np.testing.assert_allclose(r.path[-1], g)
         assert validate_path(rob, r.path).valid
+
+
+class CountingWell(WellCost):
+    def __init__(self, dof: int, with_subset: bool) -> None:
+        super().__init__(dof)
+        self.sets = 0
+        if not with_subset:
+            self.subset = None  # the protocol's minimum: escapes swap the goals and restore them
+
+    def set_goals(self, goals):
+        self.sets += 1
+        super().set_goals(goals)
+
+
+def test_escapes_use_the_costs_goal_subset_instead_of_setting_goals_again() -> None:
+    from ntrl_core.planners import GradientConfig, GradientPlanner
+
+    rob = free_robot()
+    s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
+    cfg = MarchConfig(max_iters=150, connect_radius=0.05, bidirectional=False)
+    runs = {}
+    for with_subset in (True, False):
+        cost = CountingWell(2, with_subset)
+        r = GradientPlanner(rob, cost, GradientConfig(march=cfg)).plan(s, g)
+        assert r.success and validate_path(rob, r.path).valid
+        runs[with_subset] = (cost.sets, r.path)
+    assert runs[True][0] == 1  # the goals were set once, for the whole plan
+    assert runs[False][0] >= 3  # at least one escape: swapped and restored
+    np.testing.assert_allclose(runs[True][1], runs[False][1])  # same escapes either way

@@ -162,6 +162,24 @@ def test_compiled_inference_matches_eager():
     torch.testing.assert_close(fast.time(x[:, :5]), t_eager[:, :5], rtol=1e-4, atol=1e-5)
 
 
+def test_a_cost_subset_answers_for_its_rows_and_leaves_the_cost_alone():
+    from pathlib import Path
+
+    from ntrl_core.run import Run
+
+    run = Run.load(Path(__file__).resolve().parent.parent / "pretrained" / "c3d_0")
+    gen = torch.Generator().manual_seed(1)
+    g = torch.rand(5, 3, generator=gen) - 0.5
+    x = torch.rand(5, 7, 3, generator=gen) - 0.5
+    cost = run.cost_to_go()
+    cost.set_goals(g)
+    full = cost.time(x)
+    rows = torch.tensor([3, 0])
+    torch.testing.assert_close(cost.subset(rows).time(x[rows]), full[rows])
+    assert cost.goals.shape == (5, 3) and cost.fg.shape[0] == 5
+    torch.testing.assert_close(cost.time(x), full)
+
+
 def test_the_planners_cost_is_never_below_the_straight_line_time():
     from pathlib import Path
 

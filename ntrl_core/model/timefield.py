@@ -6,6 +6,7 @@ f = final linear o PirateNet trunk o [cross attention with cloud tokens] o Fouri
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -182,6 +183,13 @@ class FieldCostToGo:
     def keep_goals(self, keep: Tensor) -> None:
         """Keep the goals where keep (P,) is True, in order, without embedding them again."""
         self.goals, self.fg = self.goals[keep], self.fg[keep]
+
+    def subset(self, rows: Tensor) -> FieldCostToGo:
+        """A copy over the goals at rows (R,), sharing their embeddings, for a one-off call;
+        this cost is unchanged."""
+        out = copy.copy(self)
+        out.goals, out.fg = self.goals[rows], self.fg[rows]
+        return out
 
     @torch.inference_mode()
     def time(self, x: Tensor) -> Tensor:

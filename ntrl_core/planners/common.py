@@ -296,8 +296,9 @@ def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Te
     head that stalled jumps out of its local minimum instead (see MarchConfig), along a segment
     certified from its position x (A, dof) before the step (the last state of its path).
 
-    anchor (P, dof), travel (P,) are indexed by problem id idx (A,) and updated in place. The
-    cost's goals are swapped to the stalled problems' for one call and then restored.
+    anchor (P, dof), travel (P,) are indexed by problem id idx (A,) and updated in place. Costs
+    with ``subset(rows)`` evaluate the stalled problems' goals through it; others have their
+    goals swapped for one call and then restored.
     """
     net = (x_new - anchor[idx]).norm(dim=-1)
     stalled = (net < cfg.stall_distance) | (net < cfg.stall_ratio * travel[idx])
@@ -313,11 +314,16 @@ def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Te
     u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     rad = cfg.escape_radius * torch.rand((R, M, 1), generator=gen, dtype=x.dtype, device=x.device).sqrt()
     cand = torch.cat([h[:, None], torch.minimum(torch.maximum(h[:, None] + rad * u, lo), hi)], dim=1)
-    cost.set_goals(gs)
-    try:
-        T = torch.nan_to_num(cost.time(cand), nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
-    finally:
-        cost.set_goals(g)
+    subset = getattr(cost, "subset", None)
+    if subset is not None:  # the stalled problems' goals, without embedding them again
+        T = subset(rows).time(cand)
+    else:
+        cost.set_goals(gs)
+        try:
+            T = cost.time(cand)
+        finally:
+            cost.set_goals(g)
+    T = torch.nan_to_num(T, nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
     ok, _ = joins_goal(robot, h.repeat_interleave(M, dim=0), cand[:, 1:].reshape(R * M, dof),
                        dataclasses.replace(cfg, connect_radius=math.inf))
     T_c = torch.where(ok.reshape(R, M), T[:, 1:], torch.full_like(T[:, 1:], math.inf))

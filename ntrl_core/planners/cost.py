@@ -5,6 +5,7 @@ caches the goals' embeddings; ``EuclideanCostToGo`` is the free-space field, for
 """
 from __future__ import annotations
 
+import copy
 from typing import Protocol
 
 import torch
@@ -42,6 +43,13 @@ class EuclideanCostToGo:
         """Keep the goals where keep (P,) is True (planners call it as problems finish)."""
         assert self.goals is not None, "set_goals first"
         self.goals = self.goals[keep]
+
+    def subset(self, rows: Tensor) -> EuclideanCostToGo:
+        """A copy over the goals at rows (R,) for a one-off call; this cost is unchanged."""
+        assert self.goals is not None, "set_goals first"
+        out = copy.copy(self)
+        out.goals = self.goals[rows]
+        return out
 
     def time(self, x: Tensor) -> Tensor:
         assert self.goals is not None, "set_goals first"
