@@ -43,9 +43,6 @@ class LossConfig:
     viscosity: float = 0.0
     #: the normal term's weight is (normal_offset - S*): 1.001 in the demo, so it never vanishes
     normal_offset: float = 1.001
-    #: weight of L_E where S* is at its floor (inside obstacles and within d_min of them), where
-    #: the field must climb at 1 / S* for walls to hold; 1 = the paper's uniform weight
-    w_inside: float = 1.0
 
 
 def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: float = 1e-2) -> Tensor:
@@ -62,11 +59,10 @@ def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: 
 
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
-              ctx: Tensor | None = None, s_min: float | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+              ctx: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
 
-    lower/upper: (dof,) unit bounds. s_min: the speed field's floor S*(d_min), needed when
-    cfg.w_inside != 1."""
+    lower/upper: (dof,) unit bounds."""
     t, gs, gg, fs, fg = model.time_grad_embed(batch.qs, batch.qg, ctx)
     zero = torch.zeros_like(t)
     total = zero
@@ -81,14 +77,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             eg = (batch.sg * (ngg - cfg.viscosity * lap_g)).clamp_min(1e-8)
         else:
             es, eg = batch.ss * ngs, batch.sg * ngg
-        les, leg = (torch.sqrt(es + 1e-12) - 1) ** 2, (torch.sqrt(eg + 1e-12) - 1) ** 2
-        if cfg.w_inside != 1.0:
-            if s_min is None:
-                raise ValueError("loss.w_inside needs the speed field's floor s_min")
-            floor = s_min * (1 + 1e-6)
-            les = torch.where(batch.ss <= floor, cfg.w_inside * les, les)
-            leg = torch.where(batch.sg <= floor, cfg.w_inside * leg, leg)
-        le = les + leg
+        le = (torch.sqrt(es + 1e-12) - 1) ** 2 + (torch.sqrt(eg + 1e-12) - 1) ** 2
         parts["eikonal"] = le
         total = total + cfg.w_eikonal * le
 

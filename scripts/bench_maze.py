@@ -49,8 +49,6 @@ VARIANTS: dict[str, dict] = {
     "ours +prior": {"model": {"euclidean_prior": True}},
     # not in the paper: ours with a TD step 2.5x the paper's (information travels further per step)
     "ours h=0.05": {"loss": {"td_step": 0.05}},
-    # not in the paper: L_E weighted 4x where S* is at its floor (inside walls), RESULTS 3d
-    "ours w_in=4": {"loss": {"w_inside": 4.0}},
 }
 
 
@@ -64,7 +62,7 @@ def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int) -
     speed = SpeedField(robot, cfg.speed, scene.kind)
     samples = make_samples(robot, speed, cfg.samples)
     t0 = time.perf_counter()
-    model, records = train(robot, samples, cfg, progress=False, speed=speed)
+    model, records = train(robot, samples, cfg, progress=False)
     t_train = time.perf_counter() - t0
     goals = default_eval_goals(robot)
     err = fmm_error(model, robot, speed, goals, grid)

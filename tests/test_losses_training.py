@@ -63,33 +63,6 @@ def test_wrong_speed_is_penalised_by_eikonal_and_td():
     assert float(logs["td"]) == pytest.approx(2 * 0.02**2, rel=0.05)
 
 
-def test_w_inside_weights_the_eikonal_term_where_the_speed_is_at_its_floor():
-    b = _free_batch()
-    floor = torch.arange(len(b.ss)) < len(b.ss) // 2
-    b.ss = b.sg = torch.where(floor, 0.25, 1.0).to(torch.float64)
-    # T = 2|d|: S* |grad T| is 0.5 on the floor half and 2 elsewhere, at both ends
-    at_floor, elsewhere = 2 * (0.5**0.5 - 1) ** 2, 2 * (2**0.5 - 1) ** 2
-    for w in (1.0, 4.0):
-        cfg = LossConfig(td=False, normal=False, causality=False, w_inside=w)
-        _, logs = ntrl_loss(ScaledEuclid(2.0), b, cfg, LO, HI, s_min=0.25)
-        assert float(logs["eikonal"]) == pytest.approx((w * at_floor + elsewhere) / 2, rel=1e-9)
-    with pytest.raises(ValueError, match="s_min"):
-        ntrl_loss(ScaledEuclid(2.0), b, LossConfig(w_inside=4.0), LO, HI)
-
-
-def test_training_finds_the_speed_floor_itself_for_w_inside(tmp_path):
-    scene = Scene(2, [0, 0], [1, 1])
-    robot = PointRobot(scene)
-    cfg = RunConfig()
-    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
-    cfg.loss.w_inside = 4.0
-    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 1, 64, 1
-    cfg.samples = SampleConfig(n_pairs=500, cache_dir=str(tmp_path))
-    samples = make_samples(robot, SpeedField(robot, cfg.speed), cfg.samples)
-    _, records = train(robot, samples, cfg, progress=False)  # no speed given: built from cfg.speed
-    assert np.isfinite(records[-1]["loss"])
-
-
 def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal():
     b = _free_batch()
     d = b.qs - b.qg
