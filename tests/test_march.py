@@ -185,3 +185,33 @@ def test_escapes_use_the_costs_goal_subset_instead_of_setting_goals_again() -> N
     assert runs[True][0] == 1  # the goals were set once, for the whole plan
     assert runs[False][0] >= 3  # at least one escape: swapped and restored
     np.testing.assert_allclose(runs[True][1], runs[False][1])  # same escapes either way
+
+
+def test_an_escape_jump_is_certified_from_the_last_state_of_the_path() -> None:
+    """The jump replaces this iteration's step, so the path goes from the pre-step position x
+    to the jump target: that segment, not one from the post-step x_new, must be clear."""
+    import dataclasses
+
+    from ntrl_core.planners.common import _escape_stalls
+    from ntrl_core.scene.boxes import Boxes
+
+    # unit box; a wall at x = -0.1 (|y| < 0.2) between the head and its goal
+    rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[-0.1, 0.0]], [[0.04, 0.4]])]))
+    x = torch.tensor([[-0.3, 0.0]])  # the last state of the path, left of the wall
+    x_new = torch.tensor([[0.05, 0.02]])  # a head placed right of the wall
+    g = torch.tensor([[0.4, 0.0]])
+    cost = EuclideanCostToGo(2)
+    cost.set_goals(g)
+    idx = torch.tensor([0])
+    cfg = dataclasses.replace(MarchConfig(), escape_samples=256)
+    lo, hi = torch.tensor(rob.lower, dtype=torch.float32), torch.tensor(rob.upper, dtype=torch.float32)
+    jumped = 0
+    for seed in range(20):
+        anchor = x_new.clone()  # no net move over the window: stalled
+        out = _escape_stalls(rob, cost, x, x_new, g, idx, anchor, torch.zeros(1), cfg,
+                             torch.Generator().manual_seed(seed), lo, hi)
+        if not torch.equal(out, x_new):
+            jumped += 1
+            seg = np.stack([x[0].double().numpy(), out[0].double().numpy()])
+            assert validate_path(rob, seg).valid, out
+    assert jumped >= 10  # around the wall's ends there is always somewhere lower to go
