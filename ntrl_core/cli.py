@@ -136,7 +136,7 @@ def cmd_train(args) -> int:
             while (out / f"log.{n}.jsonl").exists():
                 n += 1
             log.rename(out / f"log.{n}.jsonl")
-            meta["earlier_logs"] = sorted(p.name for p in out.glob("log.*.jsonl"))
+            meta["earlier_logs"] = [f"log.{i}.jsonl" for i in range(1, n + 1) if (out / f"log.{i}.jsonl").exists()]
     log.unlink(missing_ok=True)
     # written first so that a run can be inspected (plan, plot) while it trains
     (out / "run.json").write_text(json.dumps(meta, indent=2))

@@ -26,6 +26,11 @@ def configure_threads(threads: int | None) -> None:
     torch.set_num_threads(n)
 
 
+def cosine_scale(frac: float, final_ratio: float) -> float:
+    """The learning-rate factor at fraction ``frac`` in [0, 1] of a run: 1 down to final_ratio."""
+    return final_ratio + (1 - final_ratio) * 0.5 * (1 + math.cos(math.pi * min(max(frac, 0.0), 1.0)))
+
+
 def _as_list(x) -> list:
     return list(x) if isinstance(x, (list, tuple)) else [x]
 
@@ -93,8 +98,7 @@ def train(
                 frac = (epoch - 1) / max(tc.epochs - 1, 1)
                 if tc.time_budget_s:
                     frac = max(frac, (time.perf_counter() - t0) / tc.time_budget_s)
-                frac = min(frac, 1.0)
-                scale = tc.lr_final_ratio + (1 - tc.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
+                scale = cosine_scale(frac, tc.lr_final_ratio)
                 for group in opt.param_groups:
                     group["lr"] = tc.lr * scale
             total, terms = 0.0, {}

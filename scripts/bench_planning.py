@@ -86,7 +86,6 @@ def main() -> int:
     if a.merge:
         print(table([json.loads(Path(f).read_text()) for f in a.merge]))
         return 0
-    torch.set_num_threads(torch.get_num_threads())
     report = {"meta": {"date": time.strftime("%Y-%m-%d"), "machine": platform.processor() or platform.machine(),
                        "threads": torch.get_num_threads(), "torch": torch.__version__, "floor": a.floor,
                        "command": " ".join(sys.argv)}, "scenes": {}}

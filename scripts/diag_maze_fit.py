@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import sys
 import time
@@ -30,7 +29,7 @@ from ntrl_core.robot import PointRobot  # noqa: E402
 from ntrl_core.samples import make_samples  # noqa: E402
 from ntrl_core.scene.io import load_scene  # noqa: E402
 from ntrl_core.speed import SpeedField  # noqa: E402
-from ntrl_core.train import train  # noqa: E402
+from ntrl_core.train import cosine_scale, train  # noqa: E402
 
 
 def fmm_pairs(robot: PointRobot, speed: SpeedField, n_goals: int, grid: int, seed: int
@@ -47,8 +46,7 @@ def fmm_pairs(robot: PointRobot, speed: SpeedField, n_goals: int, grid: int, see
         xs.append(pts[ok])
         gs.append(np.broadcast_to(g, (int(ok.sum()), len(g))))
         ts.append(t[ok])
-    as_t = lambda a: torch.as_tensor(np.concatenate(a), dtype=torch.float32)  # noqa: E731
-    return as_t(xs), as_t(gs), as_t(ts)
+    return tuple(torch.as_tensor(np.concatenate(v), dtype=torch.float32) for v in (xs, gs, ts))
 
 
 def main() -> int:
@@ -78,9 +76,8 @@ def main() -> int:
     log: list[dict] = []
     t0 = time.perf_counter()
     for step in range(1, a.steps + 1):
-        frac = (step - 1) / max(a.steps - 1, 1)
         for group in opt.param_groups:
-            group["lr"] = tc.lr * (tc.lr_final_ratio + (1 - tc.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * frac)))
+            group["lr"] = tc.lr * cosine_scale((step - 1) / max(a.steps - 1, 1), tc.lr_final_ratio)
         idx = torch.randint(len(t_ref), (tc.batch_size,))
         loss = ((model(x[idx], g[idx]) - t_ref[idx]) ** 2).mean()
         opt.zero_grad(set_to_none=True)

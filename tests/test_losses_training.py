@@ -14,7 +14,7 @@ from ntrl_core.robot import PointRobot
 from ntrl_core.samples import SampleConfig, make_samples
 from ntrl_core.scene import Scene
 from ntrl_core.speed import SpeedConfig, SpeedField
-from ntrl_core.train import train
+from ntrl_core.train import cosine_scale, train
 
 torch.set_num_threads(1)
 
@@ -61,6 +61,13 @@ def test_wrong_speed_is_penalised_by_eikonal_and_td():
     assert float(logs["eikonal"]) == pytest.approx(2 * (2**0.5 - 1) ** 2, rel=1e-9)
     # with T = 2|d|, a step h costs 2h in T but h / S* = h by the speed: residual h per end
     assert float(logs["td"]) == pytest.approx(2 * 0.02**2, rel=0.05)
+
+
+def test_cosine_schedule_runs_from_one_to_the_final_ratio():
+    assert cosine_scale(0.0, 0.05) == pytest.approx(1.0)
+    assert cosine_scale(0.5, 0.05) == pytest.approx(0.525)
+    assert cosine_scale(1.0, 0.05) == pytest.approx(0.05)
+    assert cosine_scale(3.0, 0.05) == pytest.approx(0.05)  # a run past its time budget stays at the floor
 
 
 def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal():
