@@ -141,7 +141,8 @@ def cmd_train(args) -> int:
     # written first so that a run can be inspected (plan, plot) while it trains
     (out / "run.json").write_text(json.dumps(meta, indent=2))
     t1 = time.perf_counter()
-    model, records = train(robot, samples, cfg, out, evaluator=evaluator, progress=not args.quiet, model=init)
+    model, records = train(robot, samples, cfg, out, evaluator=evaluator, progress=not args.quiet, model=init,
+                           speed=speed)
     t_train = time.perf_counter() - t1
     meta.update(status="done", epochs_run=len(records), train_time_s=round(t_train, 3),
                 final=records[-1] if records else {})

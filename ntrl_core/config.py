@@ -110,6 +110,12 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         cfg.speed = SpeedConfig(reshape_a=1.025)
         # a 2-core CPU trains width 128 several times faster than 256 (docs/RESULTS.md)
         cfg.model.width = 128
+        # TD steps costed along their length: a 0.02 step crosses a maze's 0.02-thick walls, and
+        # charging it the start's speed taught T to leak through them; with the honest cost the
+        # TD term can carry 3x the paper's weight (mazes 10-15 points better, docs/RESULTS.md 3e)
+        cfg.loss.td_cost = "path"
+        cfg.loss.td_points = 5
+        cfg.loss.w_td = 3e-3
     if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1

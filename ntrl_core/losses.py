@@ -5,6 +5,7 @@ L = mean_batch[(w_E L_E + w_TD L_TD + w_N L_N) * exp(-lambda_C T)]
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +40,11 @@ class LossConfig:
     w_normal: float = 1e-3
     lambda_c: float = 0.5
     td_step: float = 0.02  # unit lengths (arms: 0.005)
+    #: the TD step's cost: "start" charges h / S*(q), the speed where the step begins (the demo);
+    #: "path" charges h times the trapezoid mean of 1 / S* at td_points points along the step, so
+    #: a step into or across a wall thinner than h pays for it (needs ntrl_loss's ``speed``)
+    td_cost: str = "start"
+    td_points: int = 3
     #: P-NTFields viscosity epsilon (0 = off): S* (|grad T| - eps Lap T) = 1
     viscosity: float = 0.0
     #: the normal term's weight is (normal_offset - S*): 1.001 in the demo, so it never vanishes
@@ -58,11 +64,30 @@ def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: 
     return qs.shape[1] * (t[0] + t[1] - 2 * t[2]) / (h * h)
 
 
+def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
+               speed: Callable[[Tensor], Tensor] | None) -> Tensor:
+    """Travel time of the TD step q -> q1 (B, dof), where S*(q) = s0 (B,). -> (B,)."""
+    if cfg.td_cost == "start":
+        return h / s0
+    if cfg.td_cost != "path":
+        raise ValueError(f"loss.td_cost must be 'start' or 'path', got {cfg.td_cost!r}")
+    if speed is None:
+        raise ValueError("loss.td_cost 'path' needs the speed field (ntrl_loss(..., speed=...))")
+    n = max(int(cfg.td_points), 2)
+    t = torch.linspace(0.0, 1.0, n, dtype=q.dtype, device=q.device)[1:]  # t = 0 is s0
+    pts = q[None] + t[:, None, None] * (q1 - q)[None]  # (n - 1, B, dof)
+    inv = 1.0 / speed(pts.reshape(-1, q.shape[-1])).reshape(n - 1, -1)
+    w = torch.ones(n, dtype=q.dtype, device=q.device)
+    w[0] = w[-1] = 0.5
+    return h * (w[0] / s0 + (w[1:, None] * inv).sum(0)) / (n - 1)
+
+
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
-              ctx: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+              ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None
+              ) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
 
-    lower/upper: (dof,) unit bounds."""
+    lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path"."""
     t, gs, gg, fs, fg = model.time_grad_embed(batch.qs, batch.qg, ctx)
     zero = torch.zeros_like(t)
     total = zero
@@ -91,7 +116,8 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             f1 = model.embed(torch.cat([qs1, qg1]), ctx)
             ts1 = model.time_from_embeddings(qs1, batch.qg, f1[:b], fg.detach())
             tg1 = model.time_from_embeddings(batch.qs, qg1, fs.detach(), f1[b:])
-            cost_s, cost_g = h / batch.ss, h / batch.sg
+            cost_s = _step_cost(batch.qs, qs1, batch.ss, h, cfg, speed)
+            cost_g = _step_cost(batch.qg, qg1, batch.sg, h, cfg, speed)
             # a step that would overshoot the other end teaches nothing sound
             ms, mg = (t > cost_s).float(), (t > cost_g).float()
         ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2

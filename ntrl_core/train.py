@@ -19,6 +19,7 @@ from .config import RunConfig
 from .losses import Batch, ntrl_loss
 from .model.timefield import TimeField
 from .robot import Robot
+from .speed import SpeedField
 
 
 def configure_threads(threads: int | None) -> None:
@@ -44,6 +45,7 @@ def train(
     cloud: torch.Tensor | Sequence[torch.Tensor] | None = None,
     progress: bool = True,
     model: TimeField | None = None,
+    speed: SpeedField | Sequence[SpeedField] | None = None,
 ) -> tuple[TimeField, list[dict]]:
     """Train a time field; returns (model, per-epoch log records).
 
@@ -52,6 +54,8 @@ def train(
     splits the batch evenly among the scenes, each conditioned on its own cloud.
     With out_dir: writes checkpoint.pt (best-so-far by evaluation, else the last epoch) and
     log.jsonl as it goes. ``evaluator(model)`` -> {"rel_error": ...} runs every eval_every epochs.
+    ``speed``: each scene's S* (loss.td_cost "path" evaluates it along the TD steps); None: built
+    from cfg.speed and the robot's scene kind.
     """
     tc = cfg.train
     configure_threads(tc.threads)
@@ -63,6 +67,12 @@ def train(
         raise ValueError("train: robots, samples and clouds must be lists of the same, non-zero length")
     if len(robots) > 1 and not cfg.model.point_cloud:
         raise ValueError("training on several scenes needs a point-cloud model (model.point_cloud: true)")
+    if speed is None:
+        speeds = [SpeedField(r, cfg.speed, getattr(getattr(r, "scene", None), "kind", "generic")) for r in robots]
+    else:
+        speeds = _as_list(speed)
+    if len(speeds) != len(robots):
+        raise ValueError("train: one speed field per scene")
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     if tc.lr_schedule not in ("cosine", "constant"):
@@ -73,8 +83,8 @@ def train(
     per_scene = max(1, tc.batch_size // len(robots))
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
 
-    def loss_fn(batch: Batch, lower, upper, ctx):
-        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx)
+    def loss_fn(batch: Batch, lower, upper, ctx, sp):
+        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp)
 
     # possible because grad_q T comes from forward tangents: no double backward in the graph
     step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
@@ -104,11 +114,11 @@ def train(
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
                 loss, parts = 0.0, {}
-                for data, (lower, upper), cl in zip(datas, bounds, clouds):
+                for data, (lower, upper), cl, sp in zip(datas, bounds, clouds, speeds):
                     idx = torch.randint(data.qs.shape[0], (per_scene,), generator=gen).to(device)
                     batch = Batch(data.qs[idx], data.qg[idx], data.ss[idx], data.sg[idx], data.ns[idx], data.ng[idx])
                     ctx = model.encode_cloud(cl) if cl is not None else None
-                    s_loss, s_parts = step_loss(batch, lower, upper, ctx)
+                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp)
                     loss = loss + s_loss / len(datas)
                     for k, v in s_parts.items():
                         parts[k] = parts.get(k, 0.0) + v / len(datas)

@@ -264,7 +264,7 @@ class TrainerLogic:
             if init is not None:
                 meta["init_from"] = self.latest_run.name
             t1 = time.perf_counter()
-            _model, records = train(robot, samples, cfg, tmp, progress=False, model=init)
+            _model, records = train(robot, samples, cfg, tmp, progress=False, model=init, speed=speed)
             meta.update(status="done", epochs_run=len(records), train_time_s=round(time.perf_counter() - t1, 3),
                         final=records[-1] if records else {})
             (tmp / "run.json").write_text(json.dumps(meta, indent=2))

@@ -52,17 +52,18 @@ VARIANTS: dict[str, dict] = {
 }
 
 
-def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int) -> dict:
+def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, threads: int | None = None) -> dict:
     scene = load_scene(scene_path)
     robot = PointRobot(scene)
     base = defaults_for_kind(scene.kind, robot.dof)
     base.train.epochs = epochs
     base.train.seed = base.samples.seed = base.model.seed = seed
+    base.train.threads = threads  # train() sets torch's threads from this (None: all cores)
     cfg = RunConfig.from_dict(VARIANTS[name], base)
     speed = SpeedField(robot, cfg.speed, scene.kind)
     samples = make_samples(robot, speed, cfg.samples)
     t0 = time.perf_counter()
-    model, records = train(robot, samples, cfg, progress=False)
+    model, records = train(robot, samples, cfg, progress=False, speed=speed)
     t_train = time.perf_counter() - t0
     goals = default_eval_goals(robot)
     err = fmm_error(model, robot, speed, goals, grid)
@@ -111,7 +112,7 @@ def main() -> int:
     rows = []
     for s in a.scenes:
         for v in variants:
-            r = run_variant(s, v, a.epochs, a.grid, a.seed)
+            r = run_variant(s, v, a.epochs, a.grid, a.seed, a.threads)
             rows.append(r)
             print(f"{r['scene']:8s} {v:10s} abs {r['abs_error_scene_units']:.3f}  rel {r['rel_error']:.2%}  "
                   f"(same PDE {r['rel_error_same_pde']:.2%})  train {r['train_time_s']:.0f} s", flush=True)

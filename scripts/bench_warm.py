@@ -85,7 +85,7 @@ def main() -> int:
     for name in ("cold", "warm"):
         init = Run.load(a.run).model if name == "warm" else None
         t0 = time.perf_counter()
-        _, records = train(robot, samples, cfg, evaluator=evaluator, progress=False, model=init)
+        _, records = train(robot, samples, cfg, evaluator=evaluator, progress=False, model=init, speed=speed)
         curve = [{"epoch": r["epoch"], "time_s": r["time_s"], "rel_error": r["rel_error"]}
                  for r in records if "rel_error" in r]
         report["curves"][name] = curve

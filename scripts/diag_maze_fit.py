@@ -96,7 +96,7 @@ def main() -> int:
         def evaluator(m: TimeField) -> dict:
             return fmm_error(m, robot, speed, goals, a.grid)
 
-        _, records = train(robot, samples, ntrl, evaluator=evaluator, progress=False, model=model)
+        _, records = train(robot, samples, ntrl, evaluator=evaluator, progress=False, model=model, speed=speed)
         for r in records:
             if "rel_error" in r:
                 log.append({"phase": "ntrl", **r})

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from ntrl_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ntrl_core.config import ConfigError, RunConfig
-from ntrl_core.losses import Batch, LossConfig, ntrl_loss
+from ntrl_core.losses import Batch, LossConfig, _step_cost, ntrl_loss
 from ntrl_core.model import ModelConfig, TimeField
 from ntrl_core.robot import PointRobot
 from ntrl_core.samples import SampleConfig, make_samples
@@ -61,6 +61,34 @@ def test_wrong_speed_is_penalised_by_eikonal_and_td():
     assert float(logs["eikonal"]) == pytest.approx(2 * (2**0.5 - 1) ** 2, rel=1e-9)
     # with T = 2|d|, a step h costs 2h in T but h / S* = h by the speed: residual h per end
     assert float(logs["td"]) == pytest.approx(2 * 0.02**2, rel=0.05)
+
+
+def test_path_costed_td_is_exact_in_free_space_and_needs_the_speed():
+    cfg = LossConfig(normal=False, td_cost="path", td_points=4)
+    speed = lambda q: torch.ones(len(q), dtype=q.dtype)  # noqa: E731
+    _, logs = ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI, speed=speed)
+    assert float(logs["td"]) < 1e-12
+    with pytest.raises(ValueError, match="speed"):
+        ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI)
+
+
+def test_path_costed_td_step_pays_for_a_wall_thinner_than_the_step():
+    # a slab 0.004 < x < 0.016 at speed 0.01, free space (speed 1) elsewhere; a step of 0.02
+    # from x = 0 across it: the demo's cost sees only the start's speed
+    def speed(q):
+        inside = (q[:, 0] > 0.004) & (q[:, 0] < 0.016)
+        return torch.where(inside, 0.01, 1.0).to(q.dtype)
+
+    q = torch.zeros(3, 2, dtype=torch.float64)
+    q1 = q + torch.tensor([0.02, 0.0], dtype=torch.float64)
+    s0 = torch.ones(3, dtype=torch.float64)
+    start = _step_cost(q, q1, s0, 0.02, LossConfig(td_cost="start"), None)
+    path = _step_cost(q, q1, s0, 0.02, LossConfig(td_cost="path", td_points=5), speed)
+    assert torch.allclose(start, torch.full((3,), 0.02, dtype=torch.float64))
+    # trapezoid over x = 0, .005, .01, .015, .02: speeds 1, .01, .01, .01, 1
+    assert torch.allclose(path, torch.full((3,), 0.02 * (0.5 + 300 + 0.5) / 4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="td_cost"):
+        _step_cost(q, q1, s0, 0.02, LossConfig(td_cost="mid"), speed)
 
 
 def test_cosine_schedule_runs_from_one_to_the_final_ratio():

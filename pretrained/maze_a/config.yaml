@@ -8,6 +8,7 @@ model:
   blocks: 2
   latent: 256
   scale: 0.2
+  euclidean_prior: false
   point_cloud: false
   tokens: 64
   token_dim: 128
@@ -19,10 +20,12 @@ loss:
   normal: true
   causality: true
   w_eikonal: 0.01
-  w_td: 0.001
+  w_td: 0.003
   w_normal: 0.001
   lambda_c: 0.5
   td_step: 0.02
+  td_cost: path
+  td_points: 5
   viscosity: 0.0
   normal_offset: 1.001
 speed:
@@ -36,6 +39,7 @@ samples:
   goal_radius: null
   seed: 0
   cache_dir: null
+  cache_max_mb: 1024.0
 train:
   epochs: 600
   batch_size: 2000
@@ -50,6 +54,7 @@ train:
   rollback_keep: 5
   device: cpu
   threads: 1
+  compile: false
   seed: 0
   eval_every: 25
   eval_grid: 64
