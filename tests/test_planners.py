@@ -306,12 +306,13 @@ def test_fallback_uses_backup_when_primary_fails() -> None:
     assert not r.success and "collision" in r.error and back.calls == 1
 
 
-def test_segments_clear_matches_validate() -> None:
+@pytest.mark.parametrize("probes", [0, 8])
+def test_segments_clear_matches_validate(probes: int) -> None:
     rob = disc_robot()
     rng = np.random.default_rng(3)
     a = rob.scene.sample_free(200, rng)
     b = rob.scene.sample_free(200, rng)
-    ok = segments_clear(rob, a, b, 1e-6, max_rounds=2000)
+    ok = segments_clear(rob, a, b, 1e-6, max_rounds=2000, probes=probes)
     ref = np.array([validate_path(rob, np.stack([p, q])).valid for p, q in zip(a, b)])
     assert (ok == ref).all()
 
@@ -363,6 +364,18 @@ def test_shortcut_keeps_validity_around_disc(seed) -> None:
     out = shortcut_path(rob, path, ShortcutConfig(random_passes=2), rng)
     assert path_length(out) <= path_length(path) + 1e-9
     assert validate_path(rob, out).valid
+
+
+def test_default_shortcut_cuts_the_corners_the_greedy_pass_keeps() -> None:
+    # a wide arc around the disc, as a field that prefers clearance draws it: the greedy pass can
+    # only keep some of its vertices; the default random passes pull the path in towards the disc
+    rob = disc_robot()
+    ang = np.linspace(np.pi, 0.0, 13)
+    path = np.stack([0.4 * np.cos(ang), 0.4 * np.sin(ang)], 1)
+    greedy = shortcut_path(rob, path, ShortcutConfig(random_passes=0))
+    default = shortcut_path(rob, path, ShortcutConfig(), np.random.default_rng(0))
+    assert validate_path(rob, default).valid
+    assert path_length(default) < 0.97 * path_length(greedy)
 
 
 def test_time_limit_respected() -> None:

@@ -23,17 +23,28 @@ class ShortcutConfig:
     min_clearance: float = 1e-3
     #: sphere-tracing rounds per batched check; segments not finished by then count as blocked
     max_rounds: int = 300
-    #: random passes between points inside segments after the greedy pass
-    random_passes: int = 0
-    random_pairs: int = 32
+    #: inner points per segment probed in one call before tracing (segments_clear)
+    probes: int = 8
+    #: random passes between points inside segments after the greedy pass: the greedy pass keeps
+    #: the corners where the field's path turned (off the walls, since T prefers clearance);
+    #: these cut them. 10 passes made indoor paths 5-7 % shorter, shorter than RRTConnect's
+    #: simplified ones (docs/RESULTS.md 2e)
+    random_passes: int = 10
+    random_pairs: int = 64
+    #: stop the random passes once one saves less than this fraction of the length
+    random_min_gain: float = 0.005
 
 
 def segments_clear(
-    robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float = 1e-6, max_rounds: int = 300
+    robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float = 1e-6, max_rounds: int = 300,
+    probes: int = 0,
 ) -> np.ndarray:
     """Certify straight segments a[m] -> b[m]. a, b: (M, dof) -> (M,) bool (True: clear).
 
     Traces from both ends; clearance c at a point certifies the ball of radius c / L around it.
+    probes > 0: first one exact clearance call at the ends and that many evenly spaced inner
+    points per segment. A segment with a point at or under min_clearance is blocked, and one whose
+    points' balls already cover it is clear, both without tracing; only the rest are traced.
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -44,12 +55,24 @@ def segments_clear(
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
     inb = np.all((a >= lo) & (a <= hi) & (b >= lo) & (b <= hi), axis=1)  # bounds are a box: convex
+    todo = inb.copy()
+    if probes > 0 and inb.any():
+        f = np.linspace(0.0, 1.0, probes + 2)
+        idx = np.nonzero(inb)[0]
+        pts = a[idx, None] + f[None, :, None] * (b - a)[idx, None]
+        c = robot.exact_clearance(pts.reshape(-1, a.shape[1])).reshape(len(idx), probes + 2)
+        blocked = (c <= min_clearance).any(axis=1)
+        gap = np.linalg.norm(b[idx] - a[idx], axis=1) / (probes + 1)
+        # balls that overlap by min_clearance keep min_clearance / 2 between them, as tracing does
+        covered = ~blocked & (gap[:, None] * L + min_clearance <= c[:, :-1] + c[:, 1:]).all(axis=1)
+        ok[idx[covered]] = True
+        todo[idx[blocked | covered]] = False
     d = b - a
     seg = np.linalg.norm(d, axis=1)
     u = d / np.maximum(seg, 1e-300)[:, None]
     tf = np.zeros(M)  # certified from a
     tb = np.zeros(M)  # certified from b
-    active = inb.copy()
+    active = todo
     for _ in range(max_rounds):
         idx = np.nonzero(active)[0]
         if len(idx) == 0:
@@ -66,6 +89,10 @@ def segments_clear(
     return ok
 
 
+def _length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
 def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
     keep = [0]
     i, N = 0, len(path)
@@ -75,7 +102,7 @@ def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
             j = N - 1
         else:
             a = np.repeat(path[i][None], len(js), 0)
-            clear = segments_clear(robot, a, path[js], cfg.min_clearance, cfg.max_rounds)
+            clear = segments_clear(robot, a, path[js], cfg.min_clearance, cfg.max_rounds, cfg.probes)
             clear[0] = True  # the input's own segment: keeps validity of a valid input
             j = int(js[np.nonzero(clear)[0][-1]])
         keep.append(j)
@@ -84,7 +111,8 @@ def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
 
 
 def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.random.Generator) -> np.ndarray:
-    """Try random pairs of points along the path; apply the valid one that saves the most."""
+    """Try random pairs of points along the path (one batched check); apply the valid ones that
+    save the most, as many as do not overlap along the path."""
     seglen = np.linalg.norm(np.diff(path, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seglen)])
     total = cum[-1]
@@ -100,24 +128,31 @@ def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.ra
     p1, k1 = point(s[:, 0])
     p2, k2 = point(s[:, 1])
     cand = k2 > k1  # points on different segments: only then can a shortcut help
-    if not cand.any():
-        return path
     gain = (s[:, 1] - s[:, 0]) - np.linalg.norm(p2 - p1, axis=1)
     cand &= gain > 1e-9
     ci = np.nonzero(cand)[0]
     if len(ci) == 0:
         return path
-    ok = segments_clear(robot, p1[ci], p2[ci], cfg.min_clearance, cfg.max_rounds)
+    ok = segments_clear(robot, p1[ci], p2[ci], cfg.min_clearance, cfg.max_rounds, cfg.probes)
     if not ok.any():
         return path
-    best = ci[ok][np.argmax(gain[ci[ok]])]
-    return np.concatenate([path[: k1[best] + 1], p1[best][None], p2[best][None], path[k2[best] + 1:]])
+    chosen: list[int] = []
+    for i in ci[ok][np.argsort(-gain[ci[ok]])]:  # the largest savings first, disjoint intervals
+        if all(s[i, 1] <= s[j, 0] or s[i, 0] >= s[j, 1] for j in chosen):
+            chosen.append(int(i))
+    out, at = [], 0  # at: the next path vertex not yet emitted
+    for i in sorted(chosen, key=lambda j: s[j, 0]):
+        out.append(path[at: k1[i] + 1])
+        out.append(np.stack([p1[i], p2[i]]))
+        at = k2[i] + 1
+    out.append(path[at:])
+    return np.concatenate(out)
 
 
 def shortcut_path(
     robot: Robot, path: np.ndarray, cfg: ShortcutConfig | None = None, rng: np.random.Generator | None = None
 ) -> np.ndarray:
-    """Shorten a polyline. path: (N, dof) -> (M, dof), M <= N + 2 * random_passes, same end points."""
+    """Shorten a polyline. path: (N, dof) -> (M, dof), M <= N + random_passes * random_pairs, same end points."""
     cfg = cfg or ShortcutConfig()
     path = np.asarray(path, dtype=np.float64)
     if len(path) < 3:
@@ -132,7 +167,10 @@ def shortcut_path(
     if cfg.random_passes > 0 and len(out) >= 3:
         rng = rng or np.random.default_rng(0)
         for _ in range(cfg.random_passes):
+            before = _length(out)
             out = _random_pass(robot, out, cfg, rng)
+            if _length(out) > (1 - cfg.random_min_gain) * before:
+                break  # as good as this gets: most paths stop after one or two passes
     return out
 
 
