@@ -83,7 +83,19 @@ class RunConfig:
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ConfigError(f"unknown config section(s): {', '.join(unknown)}")
-        return cls(**out)
+        cfg = cls(**out)
+        cfg.check()
+        return cfg
+
+    def check(self) -> None:
+        """Raise ConfigError for settings that are spelled right but cannot work."""
+        choices = {("loss", "td_cost"): ("start", "path"), ("train", "lr_schedule"): ("cosine", "constant")}
+        for (section, key), allowed in choices.items():
+            value = getattr(getattr(self, section), key)
+            if value not in allowed:
+                raise ConfigError(f"{section}.{key} must be one of {', '.join(allowed)}; got {value!r}")
+        if not isinstance(self.loss.td_points, int) or self.loss.td_points < 2:
+            raise ConfigError(f"loss.td_points must be an integer of at least 2; got {self.loss.td_points!r}")
 
     @classmethod
     def from_yaml(cls, path: str | Path, base: RunConfig | None = None) -> RunConfig:

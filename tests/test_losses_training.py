@@ -260,6 +260,16 @@ def test_config_rejects_unknown_keys(tmp_path):
     assert np.isclose(RunConfig.from_yaml(p).train.lr, 4e-3)
 
 
+@pytest.mark.parametrize("text, match", [("loss: {td_cost: mid}", "td_cost"),
+                                         ("loss: {td_points: 1}", "td_points"),
+                                         ("train: {lr_schedule: linear}", "lr_schedule")])
+def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
+    p = tmp_path / "c.yaml"
+    p.write_text(text + "\n")
+    with pytest.raises(ConfigError, match=match):
+        RunConfig.from_yaml(p)
+
+
 def test_point_cloud_model_trains_on_several_scenes_at_once(tmp_path):
     """The generalising model: one network, two scenes, each step conditioned on each cloud."""
     from ntrl_core.scene.boxes import Boxes
