@@ -1,10 +1,11 @@
 """Path shortcutting against the exact geometry, with batched certified segment checks.
 
 ``segments_clear`` sphere-traces many segments at once (from both ends, one exact_clearance call
-per round for all of them), the same certificate validate_path uses. ``shortcut_path`` then
-jumps greedily from each kept vertex to the farthest vertex it sees, and optionally runs a few
-random passes between points inside segments. The result is never longer than the input and,
-when the input was valid, stays valid (every new segment passed the certified check).
+per round for all of them), the same certificate validate_path uses; a first call at a few probe
+points settles the plainly blocked and the plainly clear ones. ``shortcut_path`` then jumps
+greedily from each kept vertex to the farthest vertex it sees, and runs random passes between
+points inside segments. The result is never longer than the input and, when the input was
+valid, stays valid (every new segment passed the certified check).
 """
 from __future__ import annotations
 
@@ -27,8 +28,8 @@ class ShortcutConfig:
     probes: int = 8
     #: random passes between points inside segments after the greedy pass: the greedy pass keeps
     #: the corners where the field's path turned (off the walls, since T prefers clearance);
-    #: these cut them. 10 passes made indoor paths 5-7 % shorter, shorter than RRTConnect's
-    #: simplified ones (docs/RESULTS.md 2e)
+    #: these cut them, for paths 2-6 % shorter than before and shorter than RRTConnect's
+    #: simplified ones, at 2-4.5 ms per plan (docs/RESULTS.md 2e). 0: the greedy pass only
     random_passes: int = 10
     random_pairs: int = 64
     #: stop the random passes once one saves less than this fraction of the length
