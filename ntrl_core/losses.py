@@ -116,8 +116,9 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             f1 = model.embed(torch.cat([qs1, qg1]), ctx)
             ts1 = model.time_from_embeddings(qs1, batch.qg, f1[:b], fg.detach())
             tg1 = model.time_from_embeddings(batch.qs, qg1, fs.detach(), f1[b:])
-            cost_s = _step_cost(batch.qs, qs1, batch.ss, h, cfg, speed)
-            cost_g = _step_cost(batch.qg, qg1, batch.sg, h, cfg, speed)
+            # both ends in one call: for "path" that is one clearance evaluation per step
+            cost_s, cost_g = _step_cost(torch.cat([batch.qs, batch.qg]), torch.cat([qs1, qg1]),
+                                        torch.cat([batch.ss, batch.sg]), h, cfg, speed).split(b)
             # a step that would overshoot the other end teaches nothing sound
             ms, mg = (t > cost_s).float(), (t > cost_g).float()
         ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2

@@ -270,6 +270,13 @@ def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
         RunConfig.from_yaml(p)
 
 
+def test_train_refuses_a_config_built_in_code_that_cannot_work():
+    cfg = RunConfig()
+    cfg.loss.td_cost = "mid"
+    with pytest.raises(ConfigError, match="td_cost"):
+        train(PointRobot(Scene(2, [0, 0], [1, 1])), _free_batch(), cfg, progress=False)
+
+
 def test_point_cloud_model_trains_on_several_scenes_at_once(tmp_path):
     """The generalising model: one network, two scenes, each step conditioned on each cloud."""
     from ntrl_core.scene.boxes import Boxes

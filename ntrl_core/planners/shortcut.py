@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..robot import Robot
+from ..validate import path_length
 
 
 @dataclass
@@ -88,10 +89,6 @@ def segments_clear(
         ok[idx[fin]] = True
         active[idx[bad | fin]] = False
     return ok
-
-
-def _length(path: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
 
 
 def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
@@ -168,9 +165,9 @@ def shortcut_path(
     if cfg.random_passes > 0 and len(out) >= 3:
         rng = rng or np.random.default_rng(0)
         for _ in range(cfg.random_passes):
-            before = _length(out)
+            before = path_length(out)
             out = _random_pass(robot, out, cfg, rng)
-            if _length(out) > (1 - cfg.random_min_gain) * before:
+            if path_length(out) > (1 - cfg.random_min_gain) * before:
                 break  # as good as this gets: most paths stop after one or two passes
     return out
 
