@@ -19,7 +19,7 @@ from torch import Tensor
 
 from .checkpoint import load_checkpoint
 from .config import RunConfig
-from .model.timefield import FieldCostToGo, TimeField
+from .model.timefield import FieldCostToGo, TimeField, field_time_and_grad
 from .planners.base import Planner
 from .robot import PointRobot
 from .scene.base import Scene, SceneError
@@ -65,6 +65,8 @@ class Run:
     config: RunConfig
     #: the embedding the planners' cost-to-go uses (model.embed unless compile_inference ran)
     embed: Callable[[Tensor, Tensor | None], Tensor] | None = None
+    #: the compiled form of timefield.field_time_and_grad (set by compile_inference)
+    compiled_grad: Callable | None = None
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
@@ -94,22 +96,33 @@ class Run:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
             with torch.no_grad():
                 ctx = self.model.encode_cloud(cloud)
-        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor)
+        grad_fn = None
+        if self.compiled_grad is not None:
+            fn, model = self.compiled_grad, self.model
 
-    def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 100, 200)) -> float:
-        """torch.compile the embedding the planners call, and compile it now for batches of
-        ``sizes`` points (one goal, both ends, an MPPI iteration one way and both ways), so that
-        no request pays for it. Returns the seconds it took. Planners made afterwards use it.
-        Measured on a loaded 2-core CPU: each model call 1.3-1.9x faster; end to end on a quiet
-        one, no gain beyond noise (docs/RESULTS.md §2), hence off by default."""
+            def grad_fn(x: Tensor, goals: Tensor, fg: Tensor) -> tuple[Tensor, Tensor]:
+                return fn(model, ctx, floor, x, goals, fg)
+        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor, grad_fn=grad_fn)
+
+    def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
+        """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and
+        the gradient planner's fused cost-and-gradient step, and compile both now for batches
+        of ``sizes`` points (one goal, both ends of one problem, a general batch, an MPPI
+        iteration one way and both ways), so that no request pays for it. Returns the seconds it
+        took. Planners made afterwards use it. Measured on a 2-core CPU: the fused step is
+        about 1.4x faster per call, the embedding 1.3-1.9x (docs/RESULTS.md section 2)."""
         import time
 
         t0 = time.perf_counter()
         fn = torch.compile(self.model.embed, dynamic=True)
-        ctx = self.cost_to_go().ctx
+        self.compiled_grad = torch.compile(field_time_and_grad, dynamic=True)
+        cost = self.cost_to_go()
         with torch.inference_mode():
             for n in sizes:
-                fn(torch.zeros(n, self.model.dof), ctx)
+                fn(torch.zeros(n, self.model.dof), cost.ctx)
+                if self.model.metric is not None and hasattr(self.model.metric, "analytic_grad"):
+                    cost.set_goals(torch.full((n, self.model.dof), 0.5))
+                    cost.time_and_grad(torch.zeros(n, self.model.dof))
         self.embed = fn
         return time.perf_counter() - t0
 

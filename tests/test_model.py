@@ -153,9 +153,16 @@ def test_compiled_inference_matches_eager():
     eager = run.cost_to_go()
     eager.set_goals(g)
     t_eager = eager.time(x)
+    xs, gs = torch.rand(5, 3) - 0.5, torch.rand(5, 3) - 0.5
+    eager.set_goals(gs)
+    tg_eager = eager.time_and_grad(xs)
     assert run.compile_inference(sizes=(1, 4)) > 0
     fast = run.cost_to_go()
     assert fast.embed is run.embed and fast.embed is not run.model.embed
+    assert fast.grad_fn != fast.analytic_time_and_grad  # the gradient planner's step, compiled
+    fast.set_goals(gs)
+    for a, b in zip(fast.time_and_grad(xs), tg_eager):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     fast.set_goals(g)
     torch.testing.assert_close(fast.time(x), t_eager, rtol=1e-4, atol=1e-5)
     fast.keep_goals(torch.tensor([True]))

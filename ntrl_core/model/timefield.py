@@ -165,13 +165,16 @@ class FieldCostToGo:
     instead, whose descent leads towards the goal. floor = 0 gives the field as learned.
     """
 
-    def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None, floor: float = 1.0) -> None:
-        """embed: a stand-in for model.embed with its signature (e.g. a compiled one)."""
+    def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None, floor: float = 1.0,
+                 grad_fn=None) -> None:
+        """embed: a stand-in for model.embed with its signature (e.g. a compiled one).
+        grad_fn: a stand-in for ``analytic_time_and_grad`` (e.g. a compiled one)."""
         self.model = model.eval()
         self.dof = model.dof
         self.ctx = ctx
         self.embed = embed or model.embed
         self.floor = float(floor)
+        self.grad_fn = grad_fn or self.analytic_time_and_grad
         self.goals: Tensor | None = None
         self.fg: Tensor | None = None
 
@@ -206,21 +209,36 @@ class FieldCostToGo:
         x = x.float()
         if m.metric is not None and hasattr(m.metric, "analytic_grad"):
             with torch.inference_mode():
-                fx, tf = m.embed_tangent(x, self.ctx)
-                t, gx, _ = m.metric.analytic_grad(fx, self.fg)
-                g = torch.einsum("bkf,bf->bk", tf, gx)
-                if m.cfg.euclidean_prior:
-                    t, g, _ = m._add_prior(x, self.goals, t, g, g)
-                return self._floored(x, t, g)
+                return self.grad_fn(x, self.goals, self.fg)
         t, gs, _ = m.time_and_grad_autograd(x, self.goals, self.ctx)
-        return self._floored(x, t.detach(), gs.detach())
+        return _floored(self.floor, x, self.goals, t.detach(), gs.detach())
 
-    def _floored(self, x: Tensor, t: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
-        """max(T, floor * |x - goal|) and its gradient. x: (P, dof); t: (P,); g: (P, dof)."""
-        if self.floor <= 0:
-            return t, g
-        d = x - self.goals
-        n = d.norm(dim=-1)
-        below = self.floor * n > t
-        g_line = self.floor * d / n.clamp_min(1e-12)[:, None]
-        return torch.where(below, self.floor * n, t), torch.where(below[:, None], g_line, g)
+    def analytic_time_and_grad(self, x: Tensor, goals: Tensor, fg: Tensor) -> tuple[Tensor, Tensor]:
+        """x, goals: (P, dof), fg: (P, latent) the goals' embeddings -> (T (P,), dT/dx (P, dof))."""
+        return field_time_and_grad(self.model, self.ctx, self.floor, x, goals, fg)
+
+
+def _floored(floor: float, x: Tensor, goals: Tensor, t: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+    """max(T, floor * |x - goal|) and its gradient. x, goals: (P, dof); t: (P,); g: (P, dof)."""
+    if floor <= 0:
+        return t, g
+    d = x - goals
+    n = d.norm(dim=-1)
+    below = floor * n > t
+    g_line = floor * d / n.clamp_min(1e-12)[:, None]
+    return torch.where(below, floor * n, t), torch.where(below[:, None], g_line, g)
+
+
+def field_time_and_grad(model: TimeField, ctx: Tensor | None, floor: float, x: Tensor, goals: Tensor,
+                        fg: Tensor) -> tuple[Tensor, Tensor]:
+    """The planners' cost max(T, floor |x - goal|) and its gradient in x, in one tangent pass,
+    for metrics with ``analytic_grad``. x, goals: (P, dof); fg: (P, latent) the goals'
+    embeddings -> (T (P,), dT/dx (P, dof)). A plain function of its arguments, so that
+    torch.compile can fuse it whole (Run.compile_inference): on the few points a planner steps,
+    dispatching each op costs more than its arithmetic."""
+    fx, tf = model.embed_tangent(x, ctx)
+    t, gx, _ = model.metric.analytic_grad(fx, fg)
+    g = torch.einsum("bkf,bf->bk", tf, gx)
+    if model.cfg.euclidean_prior:
+        t, g, _ = model._add_prior(x, goals, t, g, g)
+    return _floored(floor, x, goals, t, g)
