@@ -158,6 +158,24 @@ def test_a_stalled_head_escapes_a_local_minimum() -> None:
         assert validate_path(rob, r.path).valid
 
 
+def test_a_head_jumps_uphill_out_of_a_minimum_wider_than_the_escape_radius() -> None:
+    """Within 0.19 of the well's bottom every point is higher, so the downhill escape never
+    jumps; a random certified jump lands outside the basin now and then, and descent goes on."""
+    from ntrl_core.planners import MPPIConfig, MPPIPlanner
+
+    rob = free_robot()
+    s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
+    out = {}
+    for uphill in (False, True):
+        m = MarchConfig(max_iters=400, connect_radius=0.05, bidirectional=False, escape_radius=0.19,
+                        escape_uphill=uphill)
+        out[uphill] = MPPIPlanner(rob, WellCost(2), MPPIConfig(max_step=0.02, march=m)).plan(s, g)
+    assert not out[False].success
+    assert np.linalg.norm(out[False].path[-1] - np.array([-0.2, 0.0])) < 0.05  # still in the well
+    assert out[True].success, out[True].error
+    assert validate_path(rob, out[True].path).valid
+
+
 class CountingWell(WellCost):
     def __init__(self, dof: int, with_subset: bool) -> None:
         super().__init__(dof)

@@ -124,7 +124,8 @@ def finish_path(
 class MarchConfig:
     """Settings shared by the field planners' batched loop (unit coordinates)."""
 
-    max_iters: int = 200
+    #: the demo's MPPI ran 200; indoors a few problems need more (docs/RESULTS.md 2f)
+    max_iters: int = 400
     #: try the straight join to the goal only within this distance (inf: always)
     connect_radius: float = math.inf
     #: clearance samples along a join; a join counts when every sample's clearance exceeds
@@ -148,6 +149,9 @@ class MarchConfig:
     stall_ratio: float = 0.25
     escape_samples: int = 64
     escape_radius: float = 0.4
+    #: a stalled head that finds no lower certified point jumps to a random certified one: a
+    #: minimum of the learned field wider than escape_radius would hold it for good otherwise
+    escape_uphill: bool = True
     #: clearance below which a rollout / step is penalised or refused
     margin: float = 2e-3
     dtype: torch.dtype = torch.float32
@@ -326,14 +330,21 @@ def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Te
     T = torch.nan_to_num(T, nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
     ok, _ = joins_goal(robot, h.repeat_interleave(M, dim=0), cand[:, 1:].reshape(R * M, dof),
                        dataclasses.replace(cfg, connect_radius=math.inf))
-    T_c = torch.where(ok.reshape(R, M), T[:, 1:], torch.full_like(T[:, 1:], math.inf))
+    okm = ok.reshape(R, M)
+    T_c = torch.where(okm, T[:, 1:], torch.full_like(T[:, 1:], math.inf))
     best = T_c.argmin(dim=1)
-    better = T_c.gather(1, best[:, None])[:, 0] < T[:, 0]
-    if not bool(better.any()):
+    move = T_c.gather(1, best[:, None])[:, 0] < T[:, 0]
+    if cfg.escape_uphill:
+        some = okm.any(dim=1)
+        # rows with no certified candidate get uniform weights; they do not move anyway
+        rnd = torch.multinomial(okm.to(x.dtype) + (~some)[:, None].to(x.dtype), 1, generator=gen)[:, 0]
+        best = torch.where(move, best, rnd)
+        move = move | some
+    if not bool(move.any()):
         return x_new
     x_new = x_new.clone()
-    jump = rows[better]
-    x_new[jump] = cand[better, 1 + best[better]]
+    jump = rows[move]
+    x_new[jump] = cand[move, 1 + best[move]]
     anchor[idx[jump]] = x_new[jump]
     return x_new
 

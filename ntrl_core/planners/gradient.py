@@ -26,7 +26,7 @@ class GradientConfig:
     max_step: float = 0.1
     min_step: float = 0.005
     step_gain: float = 0.9
-    march: MarchConfig = field(default_factory=lambda: MarchConfig(max_iters=400))
+    march: MarchConfig = field(default_factory=MarchConfig)
     shortcut: ShortcutConfig | None = field(default_factory=ShortcutConfig)
     #: seconds per batch when plan_batch gets no time limit
     time_limit: float = 5.0
