@@ -181,9 +181,12 @@ class Boxes:
                 local = x[i : i + _CHUNK, None, :] - self.center[None]
             q = np.abs(local, out=local)
             q -= h
-            inside = np.minimum(q.max(-1), 0)
-            np.maximum(q, 0, out=q)
-            out[i : i + _CHUNK] = (np.sqrt(np.einsum("bmd,bmd->bm", q, q)) + inside).min(-1)
+            # reductions over the short last axis one slice at a time: numpy's own are ~3x slower
+            top, sq = q[..., 0].copy(), np.square(np.maximum(q[..., 0], 0))
+            for k in range(1, self.dim):
+                np.maximum(top, q[..., k], out=top)
+                sq += np.square(np.maximum(q[..., k], 0))
+            out[i : i + _CHUNK] = (np.sqrt(sq) + np.minimum(top, 0)).min(-1)
         return out
 
     def inside(self, x: np.ndarray) -> np.ndarray:
