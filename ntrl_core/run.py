@@ -117,12 +117,14 @@ class Run:
         fn = torch.compile(self.model.embed, dynamic=True)
         self.compiled_grad = torch.compile(field_time_and_grad, dynamic=True)
         cost = self.cost_to_go()
-        with torch.inference_mode():
-            for n in sizes:
-                fn(torch.zeros(n, self.model.dof), cost.ctx)
-                if self.model.metric is not None and hasattr(self.model.metric, "analytic_grad"):
-                    cost.set_goals(torch.full((n, self.model.dof), 0.5))
-                    cost.time_and_grad(torch.zeros(n, self.model.dof))
+        for n in sizes:
+            # made outside inference mode, as the planners' are: dynamo guards on the difference
+            q = torch.zeros(n, self.model.dof)
+            with torch.inference_mode():
+                fn(q, cost.ctx)
+            if self.model.metric is not None and hasattr(self.model.metric, "analytic_grad"):
+                cost.set_goals(torch.full((n, self.model.dof), 0.5))
+                cost.time_and_grad(q)
         self.embed = fn
         return time.perf_counter() - t0
 
