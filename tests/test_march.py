@@ -150,7 +150,8 @@ def test_a_stalled_head_escapes_a_local_minimum() -> None:
         trapped = make(MarchConfig(max_iters=150, connect_radius=0.05, bidirectional=False, stall_window=0))
         r0 = trapped.plan(s, g)
         assert not r0.success
-        assert np.linalg.norm(r0.path[-1] - np.array([-0.2, 0.0])) < 0.05  # stuck in the well
+        # stuck in the well (the gradient planner bounces there by up to a long step, 0.15)
+        assert np.linalg.norm(r0.path[-1] - np.array([-0.2, 0.0])) < 0.2
         freed = make(MarchConfig(max_iters=150, connect_radius=0.05, bidirectional=False))
         r = freed.plan(s, g)
         assert r.success, r.error

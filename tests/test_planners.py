@@ -462,3 +462,29 @@ def test_fallback_gives_the_primary_only_its_share_of_the_time_limit() -> None:
     r = fb.plan(np.zeros(2), np.ones(2), 4.0)
     assert seen["limit"] == pytest.approx(1.0) and seen["backup_limit"] == pytest.approx(4.0)
     assert r.success and r.planner == "backup" and r.info["fallback"]
+
+
+def test_gradient_long_steps_along_a_wall_are_certified_and_fewer() -> None:
+    """Descending along a wall, the clearance bound alone allows 0.027-long steps; the long
+    steps (3x, each certified by clearance samples) get there in far fewer, and the raw path,
+    unshortcut, still validates densely."""
+    from ntrl_core.scene.boxes import Boxes
+
+    rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[0.0, -0.05]], [[0.9, 0.1]])]))
+    s, g = np.array([-0.4, 0.03]), np.array([0.4, 0.03])
+    march = MarchConfig(connect_radius=0.05, bidirectional=False, stall_window=0)
+    out = {}
+    for gain in (0.0, 3.0):
+        pl = GradientPlanner(rob, EuclideanCostToGo(2), GradientConfig(long_gain=gain, march=march, shortcut=None))
+        out[gain] = pl.plan(s, g)
+        assert out[gain].success, out[gain].error
+        assert validate_path(rob, out[gain].path).valid
+    assert out[0.0].info["iterations"] >= 2.5 * out[3.0].info["iterations"]
+    steps = np.linalg.norm(np.diff(out[3.0].path[:-1], axis=0), axis=1)
+    assert steps.max() > 0.08  # 3x the clearance of 0.03
+    # the certificate itself: across the wall no, along it yes, grazing within the margin no
+    pl = GradientPlanner(rob, EuclideanCostToGo(2))
+    x = torch.tensor([[-0.2, 0.03], [-0.2, 0.03], [-0.2, 0.003]])
+    u = torch.tensor([[0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
+    ok = pl._certified(x, u, torch.full((3,), 0.09), margin=2e-3)
+    assert ok.tolist() == [False, True, False]

@@ -2,7 +2,9 @@
 
 x <- x - step * grad_x T / |grad_x T| with step = clamp(gain * clearance, min_step, max_step),
 so free space takes long steps; a problem ends once the straight segment to its goal is
-certified free, then the path is shortcut and validated.
+certified free, then the path is shortcut and validated. Near obstacles the clearance bound
+makes steps short; a step of up to long_gain times the clearance is taken instead where
+clearance samples along it certify it.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, plan_by_march, plan_one, safe_step, step_limit
+from .common import MarchConfig, clearance_of, plan_by_march, plan_one, safe_step, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -26,6 +28,13 @@ class GradientConfig:
     max_step: float = 0.1
     min_step: float = 0.005
     step_gain: float = 0.9
+    #: try a step of clamp(long_gain * clearance, ..., long_max_step) first, certified by
+    #: long_samples clearance samples along it (one batched call); long_gain 0: never.
+    #: Gradient descent hugs obstacles, where the clearance bound alone makes its steps short:
+    #: 3x cuts the iterations by a third (docs/RESULTS.md 2f)
+    long_gain: float = 3.0
+    long_max_step: float = 0.15
+    long_samples: int = 8
     march: MarchConfig = field(default_factory=MarchConfig)
     shortcut: ShortcutConfig | None = field(default_factory=ShortcutConfig)
     #: seconds per batch when plan_batch gets no time limit
@@ -62,14 +71,24 @@ class GradientPlanner:
         with torch.enable_grad():
             _, gr = self.cost.time_and_grad(x)
         gr = torch.nan_to_num(gr.detach())
-        r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, (g - x).norm(dim=-1))
-        x_new = x - r[:, None] * gr / gr.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        to_goal = (g - x).norm(dim=-1)
+        r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
+        gn = gr.norm(dim=-1)
+        u = -gr / gn.clamp_min(1e-12)[:, None]
+        x_new = x + r[:, None] * u
+        m = cfg.march.margin
+        stuck = gn == 0
+        long = torch.zeros_like(stuck)
+        if cfg.long_gain > 0:
+            r_long = torch.minimum(torch.clamp(cfg.long_gain * free, max=cfg.long_max_step), to_goal)
+            try_long = (r_long > 1.01 * r) & ~stuck
+            if bool(try_long.any()):
+                long = try_long & self._certified(x, u, r_long, m)
+                x_new = torch.where(long[:, None], x + r_long[:, None] * u, x_new)
         # A step into the margin means descent hit an obstacle (typically on a ridge of T, where
         # the gradient points straight at it): take a random step instead to break the symmetry.
         # Steps shorter than free - margin are safe by the Lipschitz bound and are not checked.
-        m = cfg.march.margin
-        stuck = gr.norm(dim=-1) == 0
-        risky = r > free - m
+        risky = (r > free - m) & ~long
         if not bool((risky | stuck).any()):
             return x_new
         bad = stuck | (risky & ~safe_step(self.robot, x_new, r, free, m))
@@ -77,5 +96,14 @@ class GradientPlanner:
             z = torch.randn(x.shape, generator=self.gen, dtype=x.dtype, device=x.device)
             x_rand = x + r[:, None] * z / z.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             x_new = torch.where(bad[:, None], x_rand, x_new)
-            bad = ~safe_step(self.robot, x_new, r, free, m)
+            bad = ~safe_step(self.robot, x_new, r, free, m) & ~long
         return torch.where(bad[:, None], x, x_new)
+
+    def _certified(self, x: Tensor, u: Tensor, r: Tensor, margin: float) -> Tensor:
+        """(A,) bool: the segments x -> x + r u (x, u: (A, dof), r: (A,)) keep ``margin``: every
+        one of n samples along it clears margin plus L times half their spacing."""
+        n = self.cfg.long_samples
+        s = torch.arange(1, n + 1, dtype=x.dtype, device=x.device) / n
+        c = clearance_of(self.robot, x[:, None, :] + (r[:, None] * s)[:, :, None] * u[:, None, :])
+        L = max(float(getattr(self.robot, "lipschitz", 1.0)), 1e-12)
+        return (c > (margin + L * r / (2 * n))[:, None]).all(dim=1)
