@@ -25,6 +25,7 @@ from ntrl_core.planners import (
     segments_clear,
     shortcut_path,
 )
+from ntrl_core.planners.common import segments_certified
 from ntrl_core.robot import PointRobot
 from ntrl_core.scene.base import Scene
 from ntrl_core.validate import path_length, validate_path
@@ -483,8 +484,7 @@ def test_gradient_long_steps_along_a_wall_are_certified_and_fewer() -> None:
     steps = np.linalg.norm(np.diff(out[3.0].path[:-1], axis=0), axis=1)
     assert steps.max() > 0.08  # 3x the clearance of 0.03
     # the certificate itself: across the wall no, along it yes, grazing within the margin no
-    pl = GradientPlanner(rob, EuclideanCostToGo(2))
     x = torch.tensor([[-0.2, 0.03], [-0.2, 0.03], [-0.2, 0.003]])
     u = torch.tensor([[0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
-    ok = pl._certified(x, u, torch.full((3,), 0.09), margin=2e-3)
+    ok = segments_certified(rob, x, x + 0.09 * u, margin=2e-3)
     assert ok.tolist() == [False, True, False]

@@ -406,6 +406,17 @@ def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: f
     return (c > margin) & (step <= free + c / L)
 
 
+def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, samples: int = 8) -> Tensor:
+    """(A,) bool: the segments x -> x_new (A, dof) keep ``margin``, by ``samples`` clearance
+    samples along each (one call): each clears margin plus L times half their spacing. Unlike
+    safe_step this certifies steps along a wall, far longer than the clearance."""
+    s = torch.arange(1, samples + 1, dtype=x.dtype, device=x.device) / samples
+    c = clearance_of(robot, x[:, None, :] + s[None, :, None] * (x_new - x)[:, None, :])
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    half = (x_new - x).norm(dim=-1) / (2 * samples)
+    return (c > (margin + L * half)[:, None]).all(dim=1)
+
+
 def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_goal: Tensor | None = None) -> Tensor:
     """Free radius (A,) -> per-problem step bound (A,).
 

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, clearance_of, plan_by_march, plan_one, safe_step, step_limit
+from .common import MarchConfig, plan_by_march, plan_one, safe_step, segments_certified, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -83,8 +83,9 @@ class GradientPlanner:
             r_long = torch.minimum(torch.clamp(cfg.long_gain * free, max=cfg.long_max_step), to_goal)
             try_long = (r_long > 1.01 * r) & ~stuck
             if bool(try_long.any()):
-                long = try_long & self._certified(x, u, r_long, m)
-                x_new = torch.where(long[:, None], x + r_long[:, None] * u, x_new)
+                x_long = x + r_long[:, None] * u
+                long = try_long & segments_certified(self.robot, x, x_long, m, cfg.long_samples)
+                x_new = torch.where(long[:, None], x_long, x_new)
         # A step into the margin means descent hit an obstacle (typically on a ridge of T, where
         # the gradient points straight at it): take a random step instead to break the symmetry.
         # Steps shorter than free - margin are safe by the Lipschitz bound and are not checked.
@@ -98,12 +99,3 @@ class GradientPlanner:
             x_new = torch.where(bad[:, None], x_rand, x_new)
             bad = ~safe_step(self.robot, x_new, r, free, m) & ~long
         return torch.where(bad[:, None], x, x_new)
-
-    def _certified(self, x: Tensor, u: Tensor, r: Tensor, margin: float) -> Tensor:
-        """(A,) bool: the segments x -> x + r u (x, u: (A, dof), r: (A,)) keep ``margin``: every
-        one of n samples along it clears margin plus L times half their spacing."""
-        n = self.cfg.long_samples
-        s = torch.arange(1, n + 1, dtype=x.dtype, device=x.device) / n
-        c = clearance_of(self.robot, x[:, None, :] + (r[:, None] * s)[:, :, None] * u[:, None, :])
-        L = max(float(getattr(self.robot, "lipschitz", 1.0)), 1e-12)
-        return (c > (margin + L * r / (2 * n))[:, None]).all(dim=1)

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, clearance_of, plan_by_march, plan_one, safe_step, step_limit
+from .common import MarchConfig, clearance_of, plan_by_march, plan_one, safe_step, segments_certified, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -35,10 +35,13 @@ class MPPIConfig:
 
     samples: int = 32  # K
     horizon: int = 5  # H
-    #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration
-    max_step: float = 0.1
+    #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration;
+    #: an applied step longer than the clearance is certified by clearance samples along it.
+    #: 1.8 and 0.15 instead of 0.9 and 0.1: c3d_0 7.6 -> 4.2 iterations per problem, paths as
+    #: long, as many successes (docs/RESULTS.md 2f)
+    max_step: float = 0.15
     min_step: float = 0.01
-    step_gain: float = 0.9
+    step_gain: float = 1.8
     #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
     noise: float = 1.0
     #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature)
@@ -129,12 +132,15 @@ class MPPIPlanner:
         new_mean = (w[:, :, None, None] * U).sum(dim=1)  # (A, H, dof)
         u0 = new_mean[:, 0]
         # Keep every applied step certified: a step shorter than free - margin is safe by the
-        # Lipschitz bound (no check); a longer one needs the two end balls to cover it.
+        # Lipschitz bound (no check); a longer one needs the two end balls to cover it or, along
+        # a wall, clearance samples all the way.
         x_new = x + u0
         step = u0.norm(dim=-1)
         risky = step > free - m
         if bool(risky.any()):
             bad = risky & ~safe_step(self.robot, x_new, step, free, m)
+            if bool(bad.any()):
+                bad = bad & ~segments_certified(self.robot, x, x_new, m)
             x_new = torch.where(bad[:, None], x, x_new)
         state["mean"] = torch.cat([new_mean[:, 1:], new_mean[:, -1:]], dim=1)  # receding horizon
         return x_new
