@@ -26,8 +26,9 @@ ntrl_planner:
     # Radius (m) of the ball each obstacle point stands for; 0 = the voxel edge. The voxel filter
     # adds how far it moved points (at most a voxel diagonal), so no filtered cloud has gaps.
     obstacle_radius: 0.0
-    # torch.compile the field when a run loads (15-30 s per load on a 2-core CPU, during which
-    # requests wait); model calls were 1.3-1.9x faster on a loaded CPU, no end-to-end gain quiet.
+    # torch.compile the field when a run loads (5-30 s per load on a 2-core CPU, during which
+    # requests wait): the gradient planner's step is 2-3x faster per call, but whole plans only
+    # 0-2 ms faster on a quiet machine, and MPPI's not at all (docs/RESULTS.md 2f).
     compile: false
     # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
     bag_dir: ''

@@ -109,8 +109,9 @@ class Run:
         the gradient planner's fused cost-and-gradient step, and compile both now for batches
         of ``sizes`` points (one goal, both ends of one problem, a general batch, an MPPI
         iteration one way and both ways), so that no request pays for it. Returns the seconds it
-        took. Planners made afterwards use it. Measured on a 2-core CPU: the fused step is
-        about 1.4x faster per call, the embedding 1.3-1.9x (docs/RESULTS.md section 2)."""
+        took. Planners made afterwards use it. Measured on a 2-core CPU: the fused step is 2-3x
+        faster per call for 1-5 points, the embedding no faster for MPPI's 64-256; whole plans
+        0-2 ms faster (docs/RESULTS.md 2f), hence off by default."""
         import time
 
         t0 = time.perf_counter()
