@@ -31,7 +31,7 @@ class GradientConfig:
     #: try a step of clamp(long_gain * clearance, ..., long_max_step) first, certified by
     #: long_samples clearance samples along it (one batched call); long_gain 0: never.
     #: Gradient descent hugs obstacles, where the clearance bound alone makes its steps short:
-    #: 3x cuts the iterations by a third (docs/RESULTS.md 2f)
+    #: 3x cuts the iterations by 35-40 % (docs/RESULTS.md 2f)
     long_gain: float = 3.0
     long_max_step: float = 0.15
     long_samples: int = 8
