@@ -41,7 +41,7 @@ samples:
   cache_dir: null
   cache_max_mb: 1024.0
 train:
-  epochs: 600
+  epochs: 5000
   batch_size: 2000
   steps_per_epoch: 5
   lr: 0.004
@@ -53,10 +53,10 @@ train:
   rollback_ratio: 1.2
   rollback_keep: 5
   device: cpu
-  threads: 1
+  threads: 2
   compile: false
   seed: 0
-  eval_every: 25
+  eval_every: 50
   eval_grid: 64
   target_rel_error: null
-  time_budget_s: null
+  time_budget_s: 600
