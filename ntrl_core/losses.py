@@ -77,9 +77,8 @@ def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
     t = torch.linspace(0.0, 1.0, n, dtype=q.dtype, device=q.device)[1:]  # t = 0 is s0
     pts = q[None] + t[:, None, None] * (q1 - q)[None]  # (n - 1, B, dof)
     inv = 1.0 / speed(pts.reshape(-1, q.shape[-1])).reshape(n - 1, -1)
-    w = torch.ones(n, dtype=q.dtype, device=q.device)
-    w[0] = w[-1] = 0.5
-    return h * (w[0] / s0 + (w[1:, None] * inv).sum(0)) / (n - 1)
+    # the trapezoid rule over the n points, the first of them 1 / s0
+    return h * (0.5 / s0 + inv[:-1].sum(0) + 0.5 * inv[-1]) / (n - 1)
 
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,

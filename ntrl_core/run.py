@@ -96,13 +96,7 @@ class Run:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
             with torch.no_grad():
                 ctx = self.model.encode_cloud(cloud)
-        grad_fn = None
-        if self.compiled_grad is not None:
-            fn, model = self.compiled_grad, self.model
-
-            def grad_fn(x: Tensor, goals: Tensor, fg: Tensor) -> tuple[Tensor, Tensor]:
-                return fn(model, ctx, floor, x, goals, fg)
-        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor, grad_fn=grad_fn)
+        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor, grad_fn=self.compiled_grad)
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and

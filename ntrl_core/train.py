@@ -57,6 +57,7 @@ def train(
     ``speed``: each scene's S* (loss.td_cost "path" evaluates it along the TD steps); None: built
     from cfg.speed and the robot's scene kind.
     """
+    cfg.check()  # a config built in code, not loaded, has not been checked yet
     tc = cfg.train
     configure_threads(tc.threads)
     device = torch.device(tc.device)
@@ -75,7 +76,6 @@ def train(
         raise ValueError("train: one speed field per scene")
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    cfg.check()  # a config built in code, not loaded, has not been checked yet
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
                torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]
     clouds = [c.to(device) if c is not None else None for c in clouds]

@@ -145,6 +145,7 @@ def test_euclidean_prior_keeps_a_metric_and_bounds_t_below_by_the_distance(v):
 def test_compiled_inference_matches_eager():
     from pathlib import Path
 
+    from ntrl_core.model.timefield import field_time_and_grad
     from ntrl_core.run import Run
 
     run = Run.load(Path(__file__).resolve().parent.parent / "pretrained" / "c3d_0")
@@ -159,7 +160,7 @@ def test_compiled_inference_matches_eager():
     assert run.compile_inference(sizes=(1, 4)) > 0
     fast = run.cost_to_go()
     assert fast.embed is run.embed and fast.embed is not run.model.embed
-    assert fast.grad_fn != fast.analytic_time_and_grad  # the gradient planner's step, compiled
+    assert fast.grad_fn is run.compiled_grad and eager.grad_fn is field_time_and_grad  # the step, compiled
     fast.set_goals(gs)
     for a, b in zip(fast.time_and_grad(xs), tg_eager):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

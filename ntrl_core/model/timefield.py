@@ -168,13 +168,13 @@ class FieldCostToGo:
     def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None, floor: float = 1.0,
                  grad_fn=None) -> None:
         """embed: a stand-in for model.embed with its signature (e.g. a compiled one).
-        grad_fn: a stand-in for ``analytic_time_and_grad`` (e.g. a compiled one)."""
+        grad_fn: a stand-in for ``field_time_and_grad`` with its signature (likewise)."""
         self.model = model.eval()
         self.dof = model.dof
         self.ctx = ctx
         self.embed = embed or model.embed
         self.floor = float(floor)
-        self.grad_fn = grad_fn or self.analytic_time_and_grad
+        self.grad_fn = grad_fn or field_time_and_grad
         self.goals: Tensor | None = None
         self.fg: Tensor | None = None
 
@@ -209,13 +209,9 @@ class FieldCostToGo:
         x = x.float()
         if m.metric is not None and hasattr(m.metric, "analytic_grad"):
             with torch.inference_mode():
-                return self.grad_fn(x, self.goals, self.fg)
+                return self.grad_fn(m, self.ctx, self.floor, x, self.goals, self.fg)
         t, gs, _ = m.time_and_grad_autograd(x, self.goals, self.ctx)
         return _floored(self.floor, x, self.goals, t.detach(), gs.detach())
-
-    def analytic_time_and_grad(self, x: Tensor, goals: Tensor, fg: Tensor) -> tuple[Tensor, Tensor]:
-        """x, goals: (P, dof), fg: (P, latent) the goals' embeddings -> (T (P,), dT/dx (P, dof))."""
-        return field_time_and_grad(self.model, self.ctx, self.floor, x, goals, fg)
 
 
 def _floored(floor: float, x: Tensor, goals: Tensor, t: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:

@@ -172,15 +172,27 @@ def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig) -> tuple[Te
 
     joined: the straight segment x->g is certified by clearance samples (one clearance call).
     """
-    n = cfg.connect_samples
-    s = torch.linspace(0.0, 1.0, n, dtype=x.dtype, device=x.device)
-    pts = x[:, None, :] + s[None, :, None] * (g - x)[:, None, :]  # (P, n, dof)
-    c = clearance_of(robot, pts)
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    half = (g - x).norm(dim=-1) / (2 * (n - 1))
-    need = half * L + cfg.connect_margin
+    ok, c = _sampled_segments(robot, x, g, cfg.connect_samples, cfg.connect_margin)
     near = (g - x).norm(dim=-1) <= cfg.connect_radius
-    return near & (c > need[:, None]).all(dim=1), c[:, 0]
+    return near & ok, c[:, 0]
+
+
+def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, samples: int = 9) -> Tensor:
+    """(A,) bool: the segments x -> x_new (A, dof) keep ``margin``, by ``samples`` clearance
+    samples along each, ends included (one call; the certificate of joins_goal). Unlike
+    safe_step this certifies steps along a wall, far longer than the clearance."""
+    return _sampled_segments(robot, x, x_new, samples, margin)[0]
+
+
+def _sampled_segments(robot: Robot, x: Tensor, y: Tensor, n: int, margin: float) -> tuple[Tensor, Tensor]:
+    """x, y: (A, dof) -> (clear (A,) bool, clearance at the n samples (A, n), the first at x).
+    A segment is clear when every sample clears margin plus L times half the sample spacing,
+    which keeps margin along the whole segment."""
+    s = torch.linspace(0.0, 1.0, n, dtype=x.dtype, device=x.device)
+    c = clearance_of(robot, x[:, None, :] + s[None, :, None] * (y - x)[:, None, :])
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    need = L * (y - x).norm(dim=-1) / (2 * (n - 1)) + margin
+    return (c > need[:, None]).all(dim=1), c
 
 
 def march(
@@ -404,17 +416,6 @@ def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: f
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
     c = clearance_of(robot, x_new)
     return (c > margin) & (step <= free + c / L)
-
-
-def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, samples: int = 8) -> Tensor:
-    """(A,) bool: the segments x -> x_new (A, dof) keep ``margin``, by ``samples`` clearance
-    samples along each (one call): each clears margin plus L times half their spacing. Unlike
-    safe_step this certifies steps along a wall, far longer than the clearance."""
-    s = torch.arange(1, samples + 1, dtype=x.dtype, device=x.device) / samples
-    c = clearance_of(robot, x[:, None, :] + s[None, :, None] * (x_new - x)[:, None, :])
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    half = (x_new - x).norm(dim=-1) / (2 * samples)
-    return (c > (margin + L * half)[:, None]).all(dim=1)
 
 
 def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_goal: Tensor | None = None) -> Tensor:

@@ -29,12 +29,12 @@ class GradientConfig:
     min_step: float = 0.005
     step_gain: float = 0.9
     #: try a step of clamp(long_gain * clearance, ..., long_max_step) first, certified by
-    #: long_samples clearance samples along it (one batched call); long_gain 0: never.
+    #: long_samples clearance samples along it, ends included (one batched call); 0: never.
     #: Gradient descent hugs obstacles, where the clearance bound alone makes its steps short:
     #: 3x cuts the iterations by 35-40 % (docs/RESULTS.md 2f)
     long_gain: float = 3.0
     long_max_step: float = 0.15
-    long_samples: int = 8
+    long_samples: int = 9
     march: MarchConfig = field(default_factory=MarchConfig)
     shortcut: ShortcutConfig | None = field(default_factory=ShortcutConfig)
     #: seconds per batch when plan_batch gets no time limit

@@ -164,10 +164,11 @@ def shortcut_path(
     out = _greedy(robot, path, cfg)
     if cfg.random_passes > 0 and len(out) >= 3:
         rng = rng or np.random.default_rng(0)
+        length = path_length(out)
         for _ in range(cfg.random_passes):
-            before = path_length(out)
             out = _random_pass(robot, out, cfg, rng)
-            if path_length(out) > (1 - cfg.random_min_gain) * before:
+            before, length = length, path_length(out)
+            if length > (1 - cfg.random_min_gain) * before:
                 break  # as good as this gets: most paths stop after one or two passes
     return out
 
