@@ -295,6 +295,57 @@ def test_scene_clearance_walls_units_and_combined_kinds():
     assert np.all(sc.exact_clearance(free) > 0.01)
 
 
+def test_many_boxes_across_chunks_match_brute_force():
+    """exact_distance works per box axis in chunks of points: many rotated boxes, several chunks."""
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(30, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    b = Boxes(rng.uniform(-1, 1, (30, 3)), rng.uniform(0.05, 0.6, (30, 3)), quaternion=q)
+    x = rng.uniform(-1.5, 1.5, (5000, 3))  # 5000 x 30 elements: three chunks
+    want = np.min([_box_brute(x, b.center[m], b.size[m], b.rotation[m]) for m in range(30)], axis=0)
+    np.testing.assert_allclose(b.exact_distance(x), want, atol=1e-12)
+    a = Boxes(rng.uniform(-1, 1, (30, 2)), rng.uniform(0.05, 0.6, (30, 2)))  # axis-aligned, 2D
+    x2 = rng.uniform(-1.5, 1.5, (3000, 2))
+    want2 = np.min([_box_brute(x2, a.center[m], a.size[m], np.eye(2)) for m in range(30)], axis=0)
+    np.testing.assert_array_equal(a.exact_distance(x2), want2)  # the identity frame adds no rounding
+
+
+def test_scene_clearance_small_no_grad_batches_take_the_exact_path_with_the_same_values():
+    """Small no-grad queries (the planners' certificates) are answered by exact_clearance; large
+    ones and those that need a gradient by the torch distances; all agree. A mesh whose torch
+    distance is approximate keeps the torch path."""
+    rng = np.random.default_rng(1)
+    turn = [[0, 0, 0.38268343, 0.92387953]] * 12  # 45 degrees about z
+    bx = Boxes(rng.uniform(0.5, 3.5, (12, 3)), rng.uniform(0.1, 0.8, (12, 3)), quaternion=turn)
+    pc = PointCloud(rng.uniform(0, 4, (50, 3)), radius=0.05)
+    sc = Scene(3, [0, 0, 0], [4, 4, 4], [bx, pc])
+    u = torch.tensor(sc.to_unit(rng.uniform(0, 4, (3000, 3))), dtype=torch.float32)
+    want = sc.exact_clearance(u.double().numpy())
+    with torch.no_grad():
+        small = sc.clearance(u[:40])  # numpy path
+        large = sc.clearance(u)  # torch path (above the size limit)
+    assert small.dtype == torch.float32
+    np.testing.assert_allclose(small.numpy(), want[:40], atol=1e-6)
+    np.testing.assert_allclose(large.numpy(), want, atol=1e-6)
+    ug = u[:40].clone().requires_grad_()
+    c = sc.clearance(ug)  # torch path: has a gradient
+    c.sum().backward()
+    assert ug.grad is not None and torch.all(ug.grad.norm(dim=-1) > 0.99)
+    np.testing.assert_allclose(c.detach().numpy(), want[:40], atol=1e-6)
+    with torch.inference_mode():
+        np.testing.assert_allclose(sc.clearance(u[:40]).numpy(), want[:40], atol=1e-6)
+    m = _mesh_parts()
+    mesh = TriangleMesh(m.vertices * 0.5 + 2.0, m.faces, n_samples=500)
+    assert not mesh.torch_exact and TriangleMesh(m.vertices, m.faces, n_samples=500, torch_mode="exact").torch_exact
+    sm = Scene(3, [0, 0, 0], [4, 4, 4], [mesh])
+    near = torch.tensor(sm.to_unit(rng.uniform(1.4, 2.6, (40, 3))), dtype=torch.float32)
+    with torch.no_grad():
+        approx = sm.clearance(near).numpy().astype(np.float64)
+    exact = sm.exact_clearance(near.double().numpy())
+    # nearest samples: never nearer than the exact distance, and farther somewhere
+    assert np.all(np.abs(approx) >= np.abs(exact) - 1e-6) and np.abs(approx - exact).max() > 1e-4
+
+
 def test_distance_speed_100k():
     """Smoke-level speed guard (generous for a loaded CI machine)."""
     import time

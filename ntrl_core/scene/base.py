@@ -14,6 +14,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+#: no-grad CPU clearance queries up to this many points go through exact_clearance (numpy)
+_NUMPY_MAX = 2048
+
 
 class SceneError(ValueError):
     """A scene file or scene description is malformed (message is meant for the user)."""
@@ -24,6 +27,8 @@ class Obstacle(Protocol):
     """One obstacle kind. Geometry in scene units; all inputs are batches of points."""
 
     dim: int
+    #: (optional, default False) distance() gives exact_distance's values, so that Scene may
+    #: answer small no-grad queries with exact_distance instead
 
     def distance(self, x: Tensor) -> Tensor:
         """Signed distance to the obstacle, negative inside. x: (B, dim) -> (B,). Differentiable in x."""
@@ -123,6 +128,12 @@ class Scene:
 
         Differentiable in u (the obstacle kinds' torch distances); negative in collision.
         """
+        if (len(u) <= _NUMPY_MAX and u.device.type == "cpu" and not (u.requires_grad and torch.is_grad_enabled())
+                and all(getattr(ob, "torch_exact", False) for ob in self.obstacles)):
+            # the planners' certificates: a few dozen points per call, where each torch op's
+            # dispatch costs more than its arithmetic; numpy gives the same exact values 2-4x
+            # sooner (docs/RESULTS.md 2g)
+            return torch.from_numpy(self.exact_clearance(u.detach().numpy())).to(u.dtype)
         _, lo, hi = self._consts(u)
         d = torch.minimum(u - lo, hi - u).amin(dim=-1)
         if self.obstacles:

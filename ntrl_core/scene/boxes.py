@@ -7,7 +7,8 @@ from torch import Tensor
 
 from .base import SceneError
 
-_CHUNK = 4096
+#: (points x boxes) elements per chunk of exact_distance
+_CHUNK_ELEMS = 1 << 16
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -36,6 +37,9 @@ class Boxes:
     ``quaternion`` about z ([0, 0, z, w]). The signed distance is the exact box SDF in each box's
     frame, min over boxes: exact both in torch (``distance``) and in numpy (``exact_distance``).
     """
+
+    #: distance() equals exact_distance() (see the Obstacle protocol)
+    torch_exact = True
 
     def __init__(
         self,
@@ -170,24 +174,42 @@ class Boxes:
         """Exact signed distance in float64. x: (N, dim) -> (N,)."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.dim)
         out = np.empty(len(x))
-        h = 0.5 * self.size
-        for i in range(0, len(x), _CHUNK):
-            if self.rotated:
-                m, d = self.center.shape
-                r = self.rotation
-                local = (x[i : i + _CHUNK] @ r.transpose(1, 0, 2).reshape(d, m * d)).reshape(-1, m, d)
-                local -= np.einsum("md,mde->me", self.center, r)
-            else:
-                local = x[i : i + _CHUNK, None, :] - self.center[None]
-            q = np.abs(local, out=local)
-            q -= h
-            # reductions over the short last axis one slice at a time: numpy's own are ~3x slower
-            top, sq = q[..., 0].copy(), np.square(np.maximum(q[..., 0], 0))
-            for k in range(1, self.dim):
-                np.maximum(top, q[..., k], out=top)
-                sq += np.square(np.maximum(q[..., k], 0))
-            out[i : i + _CHUNK] = (np.sqrt(sq) + np.minimum(top, 0)).min(-1)
+        axes, off, half = self._axis_frames()
+        # one contiguous (n, M) array per box axis, not an (n, M, dim) one: its last-axis slices
+        # and reductions are strided and 1.4-3.6x slower (docs/RESULTS.md 2g)
+        step = max(1, _CHUNK_ELEMS // len(self))
+        for i in range(0, len(x), step):
+            xs = x[i : i + step]
+            for k in range(self.dim):
+                q = xs @ axes[k]  # box-frame coordinate k of every point, (n, M)
+                q -= off[k]
+                np.abs(q, out=q)
+                q -= half[k]
+                if k == 0:
+                    top = q.copy()
+                    sq = np.square(np.maximum(q, 0, out=q), out=q)
+                else:
+                    np.maximum(top, q, out=top)
+                    np.maximum(q, 0, out=q)
+                    q *= q
+                    sq += q
+            np.sqrt(sq, out=sq)
+            sq += np.minimum(top, 0, out=top)
+            out[i : i + step] = sq.min(-1)
         return out
+
+    def _axis_frames(self) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Per box axis k: (dim, M) directions, (M,) offsets and (M,) half sizes, so that the
+        box-frame coordinate k of points x (N, dim) is x @ axes[k] - off[k]."""
+        f = self._cache.get("frames")
+        if f is None:
+            r = self.rotation
+            off = np.einsum("md,mde->me", self.center, r)
+            f = ([np.ascontiguousarray(r[:, :, k].T) for k in range(self.dim)],
+                 [np.ascontiguousarray(off[:, k]) for k in range(self.dim)],
+                 [np.ascontiguousarray(0.5 * self.size[:, k]) for k in range(self.dim)])
+            self._cache["frames"] = f
+        return f
 
     def inside(self, x: np.ndarray) -> np.ndarray:
         """Whether each point lies inside some box (closed boxes). x: (N, dim) -> (N,) bool."""

@@ -44,6 +44,9 @@ class PointCloud:
     found by a KD-tree without grad and the norm is taken in torch for the gradient.
     """
 
+    #: distance() equals exact_distance() (see the Obstacle protocol)
+    torch_exact = True
+
     def __init__(self, points, radius: float | None = None) -> None:
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] not in (2, 3) or len(p) == 0:

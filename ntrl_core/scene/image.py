@@ -36,6 +36,9 @@ def _rect_distance(p: np.ndarray, c: np.ndarray, half: np.ndarray) -> np.ndarray
 class OccupancyImage:
     """Occupancy pixels (H, W) bool (True = obstacle, row 0 at the top) over 2D bounds."""
 
+    #: distance() equals exact_distance() (see the Obstacle protocol)
+    torch_exact = True
+
     dim = 2
 
     def __init__(self, occupied: np.ndarray, lower, upper) -> None:

@@ -277,6 +277,11 @@ class TriangleMesh:
         """Strictly inside (watertight meshes; all False otherwise). x: (N, 3) -> (N,) bool."""
         return self.exact_distance(x) < 0
 
+    @property
+    def torch_exact(self) -> bool:
+        """distance() equals exact_distance() (see the Obstacle protocol)."""
+        return self.torch_mode == "exact"
+
     def distance(self, x: Tensor) -> Tensor:
         """Approximate signed distance, differentiable. x: (B, 3) -> (B,).
 
