@@ -27,8 +27,9 @@ ntrl_planner:
     # adds how far it moved points (at most a voxel diagonal), so no filtered cloud has gaps.
     obstacle_radius: 0.0
     # torch.compile the field when a run loads (5-30 s per load on a 2-core CPU, during which
-    # requests wait): the gradient planner's step is 2-3x faster per call, but whole plans only
-    # 0-2 ms faster on a quiet machine, and MPPI's not at all (docs/RESULTS.md 2f).
+    # requests wait). On a CPU the planners' small batches go through a numpy copy of the field
+    # anyway, which is faster still (docs/RESULTS.md 2g); compiling pays only for large batches
+    # or a GPU.
     compile: false
     # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
     bag_dir: ''

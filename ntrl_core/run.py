@@ -105,7 +105,9 @@ class Run:
         iteration one way and both ways), so that no request pays for it. Returns the seconds it
         took. Planners made afterwards use it. Measured on a 2-core CPU: the fused step is 2-3x
         faster per call for 1-5 points, the embedding no faster for MPPI's 64-256; whole plans
-        0-2 ms faster (docs/RESULTS.md 2f), hence off by default."""
+        0-2 ms faster (docs/RESULTS.md 2f), hence off by default. Since then FieldCostToGo
+        answers small CPU batches from a numpy copy of the model, faster than either
+        (docs/RESULTS.md 2g), so compiling pays only for large batches or on a GPU."""
         import time
 
         t0 = time.perf_counter()

@@ -6,7 +6,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ntrl_core.model import ModelConfig, TimeField
+from ntrl_core.model import FieldCostToGo, ModelConfig, TimeField
 from ntrl_core.model.metrics import METRICS, L1LInf, make_metric
 
 torch.set_num_threads(1)
@@ -161,6 +161,8 @@ def test_compiled_inference_matches_eager():
     fast = run.cost_to_go()
     assert fast.embed is run.embed and fast.embed is not run.model.embed
     assert fast.grad_fn is run.compiled_grad and eager.grad_fn is field_time_and_grad  # the step, compiled
+    # small CPU batches would take the numpy copy: check the compiled functions themselves
+    fast = FieldCostToGo(run.model, embed=run.embed, grad_fn=run.compiled_grad, numpy_max=0)
     fast.set_goals(gs)
     for a, b in zip(fast.time_and_grad(xs), tg_eager):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
@@ -216,3 +218,60 @@ def test_the_planners_cost_is_never_below_the_straight_line_time():
     assert 0 < int(below.sum()) < len(below)
     unit = (xs - gs) / line.reshape(-1, 1)
     torch.testing.assert_close(gv, torch.where(below[:, None], unit, g_raw))
+
+
+@pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64})])
+def test_the_numpy_copy_matches_the_torch_model(dof, kw):
+    """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
+    time and floored gradient as torch, in float32."""
+    from ntrl_core.model.numpy_field import NumpyField
+    from ntrl_core.model.timefield import field_time_and_grad
+
+    m = TimeField(dof, ModelConfig(**{**SMALL, **kw, "blocks": 2}))
+    nf = NumpyField.of(m)
+    gen = torch.Generator().manual_seed(0)
+    x, g = torch.rand(7, dof, generator=gen) - 0.5, torch.rand(7, dof, generator=gen) - 0.5
+    with torch.no_grad():
+        f, tf = m.embed_tangent(x)
+        fg = m.embed(g)
+        np.testing.assert_allclose(nf.embed(x.numpy()), m.embed(x).numpy(), atol=2e-5)
+        nf_f, nf_tf = nf.embed_tangent(x.numpy())
+        np.testing.assert_allclose(nf_f, f.numpy(), atol=2e-5)
+        np.testing.assert_allclose(nf_tf, tf.numpy(), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(nf.time_from_embeddings(x.numpy(), g.numpy(), f.numpy(), fg.numpy()),
+                                   m.time_from_embeddings(x, g, f, fg).numpy(), rtol=1e-5, atol=1e-6)
+        for floor in (0.0, 1.0, 50.0):  # 50: the straight-line floor is active everywhere
+            t, gr = field_time_and_grad(m, None, floor, x, g, fg)
+            nt, ngr = nf.time_and_grad(x.numpy(), g.numpy(), fg.numpy(), floor)
+            assert nt.dtype == ngr.dtype == np.float32
+            np.testing.assert_allclose(nt, t.numpy(), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(ngr, gr.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates():
+    from ntrl_core.model.numpy_field import NumpyField
+
+    for kw in ({"metric": "iqe"}, {"kind": "ntf"}, {"point_cloud": True, "tokens": 8, "token_dim": 16, "heads": 2}):
+        assert NumpyField.of(TimeField(2, ModelConfig(**{**SMALL, **kw}))) is None
+    m = TimeField(2, ModelConfig(**SMALL))
+    cost = FieldCostToGo(m)
+    numpy_off = FieldCostToGo(m, numpy_max=0)
+    assert cost._np is not None and numpy_off._np is None
+    gen = torch.Generator().manual_seed(1)
+    g, x = torch.rand(3, 2, generator=gen) - 0.5, torch.rand(3, 2, generator=gen) - 0.5
+    xs = torch.rand(3, 5, 2, generator=gen) - 0.5
+    opt = torch.optim.SGD(m.parameters(), lr=0.5)
+    for _ in range(2):
+        cost.set_goals(g)
+        numpy_off.set_goals(g)
+        for a, b in zip(cost.time_and_grad(x), numpy_off.time_and_grad(x)):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(cost.time(xs), numpy_off.time(xs), rtol=1e-5, atol=1e-5)
+        assert not cost._np.stale(m)
+        m.train()
+        loss = m(x, g).sum()  # a training step changes the weights in place
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        m.eval()
+        assert cost._np.stale(m)  # and set_goals at the top of the loop makes a new copy

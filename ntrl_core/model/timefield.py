@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -166,15 +167,23 @@ class FieldCostToGo:
     """
 
     def __init__(self, model: TimeField, ctx: Tensor | None = None, embed=None, floor: float = 1.0,
-                 grad_fn=None) -> None:
+                 grad_fn=None, numpy_max: int = 32) -> None:
         """embed: a stand-in for model.embed with its signature (e.g. a compiled one).
-        grad_fn: a stand-in for ``field_time_and_grad`` with its signature (likewise)."""
+        grad_fn: a stand-in for ``field_time_and_grad`` with its signature (likewise).
+        numpy_max: CPU calls on up to this many points (rollout ends: 4x as many) go through a
+        numpy copy of the model (model/numpy_field.py), where one exists; 0: never."""
         self.model = model.eval()
         self.dof = model.dof
         self.ctx = ctx
         self.embed = embed or model.embed
         self.floor = float(floor)
         self.grad_fn = grad_fn or field_time_and_grad
+        self.numpy_max = int(numpy_max)
+        self._np = None
+        if self.numpy_max > 0 and ctx is None and next(model.parameters()).device.type == "cpu":
+            from .numpy_field import NumpyField
+
+            self._np = NumpyField.of(model)
         self.goals: Tensor | None = None
         self.fg: Tensor | None = None
 
@@ -182,6 +191,8 @@ class FieldCostToGo:
     def set_goals(self, goals: Tensor) -> None:
         self.goals = goals.detach().float()
         self.fg = self.embed(self.goals, self.ctx)
+        if self._np is not None and self._np.stale(self.model):  # the weights changed since
+            self._np = type(self._np)(self.model)
 
     def keep_goals(self, keep: Tensor) -> None:
         """Keep the goals where keep (P,) is True, in order, without embedding them again."""
@@ -197,6 +208,13 @@ class FieldCostToGo:
     @torch.inference_mode()
     def time(self, x: Tensor) -> Tensor:
         p, k, d = x.shape
+        if self._np is not None and p * k <= 4 * self.numpy_max and x.device.type == "cpu":
+            xn = x.reshape(p * k, d).float().numpy()
+            gn = np.repeat(self.goals.numpy(), k, axis=0)
+            t = self._np.time_from_embeddings(xn, gn, self._np.embed(xn), np.repeat(self.fg.numpy(), k, axis=0))
+            if self.floor > 0:
+                t = np.maximum(t, self.floor * np.linalg.norm(xn - gn, axis=-1))
+            return torch.from_numpy(t.astype(np.float32, copy=False)).reshape(p, k)
         fx = self.embed(x.reshape(p * k, d).float(), self.ctx).reshape(p, k, -1)
         g = self.goals[:, None, :].expand(p, k, d)
         t = self.model.time_from_embeddings(x, g, fx, self.fg[:, None, :].expand_as(fx))
@@ -207,6 +225,9 @@ class FieldCostToGo:
     def time_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         m = self.model
         x = x.float()
+        if self._np is not None and len(x) <= self.numpy_max and x.device.type == "cpu":
+            t, g = self._np.time_and_grad(x.detach().numpy(), self.goals.numpy(), self.fg.numpy(), self.floor)
+            return torch.from_numpy(t), torch.from_numpy(g)
         if m.metric is not None and hasattr(m.metric, "analytic_grad"):
             with torch.inference_mode():
                 return self.grad_fn(m, self.ctx, self.floor, x, self.goals, self.fg)

@@ -1,0 +1,161 @@
+"""A numpy copy of a trained time field, for the planners' small CPU batches.
+
+On the few points a planner evaluates per iteration (one or two heads for the gradient planner,
+64 rollout ends per problem for MPPI), torch spends more time dispatching the ~150 operators of
+a tangent pass than computing them. The same float32 arithmetic in numpy is 2.5-3.5x faster
+there (docs/RESULTS.md 2g); on large batches torch is as fast or faster, so FieldCostToGo uses
+this copy only below a size limit.
+
+The copy covers metric models without a point-cloud encoder whose metric has a closed-form
+gradient (L1-of-L-infinity, Euclidean): ``NumpyField.of(model)`` gives None for the others. It
+holds the weights as they were when it was made; ``stale(model)`` says when they changed.
+"""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from torch import nn
+
+from .metrics import Euclidean, L1LInf
+
+if TYPE_CHECKING:
+    from .timefield import TimeField
+
+
+def _weights_version(model: nn.Module) -> int:
+    """Changes whenever a parameter or buffer is updated in place (optimiser steps,
+    load_state_dict) or replaced."""
+    return hash(tuple((id(t), t._version) for t in (*model.parameters(), *model.buffers())))
+
+
+def _linear(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+    """(W^T (in, out), bias (out,)) as contiguous float32."""
+    w = layer.weight.detach().cpu().float().numpy()
+    return np.ascontiguousarray(w.T), layer.bias.detach().cpu().float().numpy().copy()
+
+
+class NumpyField:
+    """T and dT/dq of a TimeField in numpy float32. Arrays are batch-first: q (n, dof)."""
+
+    def __init__(self, model: TimeField) -> None:
+        tr = model.trunk
+        self.version = _weights_version(model)
+        self.dof = model.dof
+        self.B = model.fourier.B.detach().cpu().float().numpy().copy()  # (dof, n_freq)
+        self.gate_u, self.gate_v = _linear(tr.gate_u), _linear(tr.gate_v)
+        self.inp = None if isinstance(tr.inp, nn.Identity) else _linear(tr.inp)
+        self.layers = [[_linear(lin) for lin in block] for block in tr.layers]
+        self.alpha = tr._alpha().detach().cpu().float().numpy().copy()
+        self.out = _linear(tr.out)
+        self.prior = bool(model.cfg.euclidean_prior)
+        m = model.metric
+        if isinstance(m, L1LInf):
+            self.metric = "l1linf"
+            self.groups, self.group_size, self.k, self.eps = m.a, m.b, m.k, m.eps
+        else:
+            self.metric = "euclidean"
+            self.eps = m.eps
+        self.c = m.c
+
+    @classmethod
+    def of(cls, model: TimeField) -> NumpyField | None:
+        """The copy, or None where it does not apply (other kinds, metrics or a cloud encoder)."""
+        if (model.cfg.kind != "metric" or model.attention is not None
+                or type(model.metric) not in (L1LInf, Euclidean)):
+            return None
+        return cls(model)
+
+    def stale(self, model: TimeField) -> bool:
+        return _weights_version(model) != self.version
+
+    # --- the network -----------------------------------------------------------------------
+    def embed(self, q: np.ndarray) -> np.ndarray:
+        """q: (n, dof) -> f(q): (n, latent)."""
+        z = q.astype(np.float32, copy=False) @ self.B
+        x = np.concatenate([np.sin(z), np.cos(z)], axis=-1)
+        u = np.sin(x @ self.gate_u[0] + self.gate_u[1])
+        v = np.sin(x @ self.gate_v[0] + self.gate_v[1])
+        d = u - v
+        h = x if self.inp is None else x @ self.inp[0] + self.inp[1]
+        for a, (l1, l2, l3) in zip(self.alpha, self.layers, strict=True):
+            z = v + np.sin(h @ l1[0] + l1[1]) * d
+            z = v + np.sin(z @ l2[0] + l2[1]) * d
+            h = h + a * (np.sin(z @ l3[0] + l3[1]) - h)
+        return h @ self.out[0] + self.out[1]
+
+    def embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """q: (n, dof) -> (f (n, latent), df/dq (n, dof, latent)), forward-mode like the torch
+        model's embed_tangent."""
+        z = q.astype(np.float32, copy=False) @ self.B
+        s, c = np.sin(z), np.cos(z)
+        x = np.concatenate([s, c], axis=-1)
+        tx = np.concatenate([c[:, None] * self.B, -s[:, None] * self.B], axis=-1)
+        u, tu = _sine(x @ self.gate_u[0] + self.gate_u[1], tx @ self.gate_u[0])
+        v, tv = _sine(x @ self.gate_v[0] + self.gate_v[1], tx @ self.gate_v[0])
+        d, td = u - v, tu - tv
+        if self.inp is None:
+            h, th = x, tx
+        else:
+            h, th = x @ self.inp[0] + self.inp[1], tx @ self.inp[0]
+        for a, (l1, l2, l3) in zip(self.alpha, self.layers, strict=True):
+            f, tf = _sine(h @ l1[0] + l1[1], th @ l1[0])
+            z, tz = v + f * d, tv + tf * d[:, None] + f[:, None] * td
+            f, tf = _sine(z @ l2[0] + l2[1], tz @ l2[0])
+            z, tz = v + f * d, tv + tf * d[:, None] + f[:, None] * td
+            y, ty = _sine(z @ l3[0] + l3[1], tz @ l3[0])
+            h, th = h + a * (y - h), th + a * (ty - th)
+        return h @ self.out[0] + self.out[1], th @ self.out[0]
+
+    # --- the metric ------------------------------------------------------------------------
+    def time_from_embeddings(self, qs: np.ndarray, qg: np.ndarray, fs: np.ndarray, fg: np.ndarray) -> np.ndarray:
+        """(n, dof) configurations and their (n, latent) embeddings -> T (n,)."""
+        if self.metric == "l1linf":
+            kd = self.k * np.sqrt(np.square(fs - fg).reshape(len(fs), self.groups, self.group_size) + self.eps)
+            top = kd.max(-1, keepdims=True)
+            lse = top[..., 0] + np.log(np.exp(kd - top).sum(-1))
+            t = self.c * ((lse - math.log(self.group_size)) / self.k).sum(-1)
+        else:
+            t = self.c * np.sqrt(np.square(fs - fg).sum(-1) + self.eps)
+        if self.prior:
+            t = t + np.sqrt(np.square(qs - qg).sum(-1) + 1e-12)
+        return t
+
+    def time_and_grad(self, x: np.ndarray, goals: np.ndarray, fg: np.ndarray, floor: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The planners' cost max(T, floor |x - goal|) and its gradient in x, as the torch
+        ``field_time_and_grad``. x, goals: (n, dof); fg: (n, latent) -> (T (n,), dT/dx (n, dof))."""
+        fx, tf = self.embed_tangent(x)
+        diff = fx - fg
+        if self.metric == "l1linf":
+            dg = diff.reshape(len(x), self.groups, self.group_size)
+            d = np.sqrt(dg * dg + self.eps)
+            kd = self.k * d
+            top = kd.max(-1, keepdims=True)
+            e = np.exp(kd - top)
+            se = e.sum(-1, keepdims=True)
+            t = self.c * ((top[..., 0] + np.log(se[..., 0]) - math.log(self.group_size)) / self.k).sum(-1)
+            gf = (self.c * (e / se) * dg / d).reshape(len(x), -1)  # softmax-weighted |.|'
+        else:
+            n = np.sqrt((diff * diff).sum(-1) + self.eps)
+            t = self.c * n
+            gf = self.c * diff / n[:, None]
+        g = np.einsum("bkf,bf->bk", tf, gf)
+        x = x.astype(np.float32, copy=False)
+        if self.prior:
+            dq = x - goals
+            nq = np.sqrt((dq * dq).sum(-1) + 1e-12)
+            t, g = t + nq, g + dq / nq[:, None]
+        if floor > 0:
+            dq = x - goals
+            nq = np.linalg.norm(dq, axis=-1)
+            below = floor * nq > t
+            t = np.where(below, floor * nq, t)
+            g = np.where(below[:, None], floor * dq / np.maximum(nq, 1e-12)[:, None], g)
+        return t.astype(np.float32, copy=False), g.astype(np.float32, copy=False)
+
+
+def _sine(y: np.ndarray, ty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sin of pre-activations y (n, w) and its tangent from ty (n, dof, w)."""
+    return np.sin(y), np.cos(y)[:, None] * ty
