@@ -47,6 +47,9 @@ class Robot(Protocol):
         """q: (N, dof) -> (N,) exact signed clearance (validation)."""
         ...
 
+    # Optional: ``exact_is_cheap: bool`` (default False): exact_clearance costs no more than
+    # clearance on small batches, so the planners' segment certificates call it directly.
+
 
 class PointRobot:
     """A point moving in a 2D or 3D scene: configuration = position."""
@@ -82,6 +85,12 @@ class PointRobot:
 
     def exact_clearance(self, q: np.ndarray) -> np.ndarray:
         return self.scene.exact_clearance(q) - self.radius / self.scene.scale
+
+    @property
+    def exact_is_cheap(self) -> bool:
+        """exact_clearance is no dearer than clearance on a few dozen points (true when every
+        obstacle's torch distance is exact anyway)."""
+        return all(getattr(ob, "torch_exact", False) for ob in self.scene.obstacles)
 
     def with_obstacles(self, points: np.ndarray, radius: float | None = None) -> PointRobot:
         """The same robot in its scene plus obstacle points (N, dof), scene units, each a ball of

@@ -488,3 +488,27 @@ def test_gradient_long_steps_along_a_wall_are_certified_and_fewer() -> None:
     u = torch.tensor([[0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
     ok = segments_certified(rob, x, x + 0.09 * u, margin=2e-3)
     assert ok.tolist() == [False, True, False]
+
+
+def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
+    """Robots whose exact clearance is cheap certify sampled segments in numpy (float64, exact
+    geometry); the others through torch. Both give the same verdicts and clearances."""
+    from ntrl_core.planners.common import _sampled_segments
+    from ntrl_core.scene.boxes import Boxes
+
+    class TorchOnly(PointRobot):
+        exact_is_cheap = False
+
+    rng = np.random.default_rng(0)
+    scene = Scene(3, [0, 0, 0], [2, 2, 1], [Boxes(rng.uniform(0.2, 1.8, (8, 3)), rng.uniform(0.1, 0.5, (8, 3)))])
+    fast, slow = PointRobot(scene), TorchOnly(scene)
+    assert fast.exact_is_cheap and not slow.exact_is_cheap
+    assert not PointRobot(Scene(2, [-1, -1], [1, 1], [Disc([0, 0], 0.3)])).exact_is_cheap
+    x = torch.tensor(rng.uniform(fast.lower, fast.upper, (200, 3)), dtype=torch.float32)
+    y = torch.tensor(rng.uniform(fast.lower, fast.upper, (200, 3)), dtype=torch.float32)
+    ok_f, c_f = _sampled_segments(fast, x, y, 16, 2e-3)
+    ok_s, c_s = _sampled_segments(slow, x, y, 16, 2e-3)
+    assert c_f.dtype == c_s.dtype == torch.float32 and c_f.shape == (200, 16)
+    torch.testing.assert_close(c_f, c_s, rtol=0, atol=1e-6)
+    assert 20 < int(ok_f.sum()) < 180  # a mix of clear and blocked segments
+    assert ok_f.tolist() == ok_s.tolist()  # (no sample lies within rounding of its threshold)

@@ -188,9 +188,18 @@ def _sampled_segments(robot: Robot, x: Tensor, y: Tensor, n: int, margin: float)
     """x, y: (A, dof) -> (clear (A,) bool, clearance at the n samples (A, n), the first at x).
     A segment is clear when every sample clears margin plus L times half the sample spacing,
     which keeps margin along the whole segment."""
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    if getattr(robot, "exact_is_cheap", False) and x.device.type == "cpu":
+        # in numpy against the exact geometry: half the time of the torch ops around the same
+        # clearance call on these few points (docs/RESULTS.md 2g)
+        xn, yn = x.double().numpy(), y.double().numpy()
+        s = np.linspace(0.0, 1.0, n)
+        pts = xn[:, None, :] + s[None, :, None] * (yn - xn)[:, None, :]
+        cn = robot.exact_clearance(pts.reshape(-1, xn.shape[1])).reshape(len(xn), n)
+        need = L * np.linalg.norm(yn - xn, axis=-1) / (2 * (n - 1)) + margin
+        return torch.from_numpy((cn > need[:, None]).all(axis=1)), torch.from_numpy(cn).to(x.dtype)
     s = torch.linspace(0.0, 1.0, n, dtype=x.dtype, device=x.device)
     c = clearance_of(robot, x[:, None, :] + s[None, :, None] * (y - x)[:, None, :])
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
     need = L * (y - x).norm(dim=-1) / (2 * (n - 1)) + margin
     return (c > need[:, None]).all(dim=1), c
 
