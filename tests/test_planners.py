@@ -318,6 +318,28 @@ def test_segments_clear_matches_validate(probes: int) -> None:
     assert (ok == ref).all()
 
 
+def test_segments_clear_traces_only_the_gaps_the_probes_leave_open() -> None:
+    """Segments running along a wall a few thousandths off it: with probes, only the gaps
+    between probes are traced, each from its probed ends, so the same verdicts take several
+    times fewer rounds of exact calls."""
+    from ntrl_core.scene.boxes import Boxes
+
+    rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[0.0, -0.05]], [[0.9, 0.1]])]))
+    calls = []
+    exact = rob.exact_clearance
+    rob.exact_clearance = lambda q: (calls.append(len(q)), exact(q))[1]
+    ys = np.array([2e-3, 3e-3, 5e-3, -1e-3])  # along the wall's top face ... into it
+    a = np.stack([np.full(4, -0.4), ys], 1)
+    b = np.stack([np.full(4, 0.4), ys], 1)
+    verdicts, rounds = {}, {}
+    for probes in (0, 8):
+        calls.clear()
+        verdicts[probes] = segments_clear(rob, a, b, 1e-3, max_rounds=5000, probes=probes).tolist()
+        rounds[probes] = len(calls)
+    assert verdicts[0] == verdicts[8] == [True, True, True, False]
+    assert rounds[8] * 4 < rounds[0]
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.floats(-0.49, 0.49), st.floats(-0.49, 0.49)), min_size=1, max_size=6))
 def test_validate_path_is_exact_around_a_disc(pts) -> None:
