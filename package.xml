@@ -7,7 +7,8 @@
     NTRL: physics-informed temporal-difference metric learning for robot motion planning.
     Ships the ROS-free core library ntrl_core and the ROS 2 nodes ntrl_ros.
     PyTorch is not a rosdep key on every platform: install it with pip (CPU or CUDA build),
-    e.g. `pip install torch`, before running the nodes.
+    e.g. `pip install torch`, before running the nodes, with trimesh, python-fcl, scikit-fmm
+    and threadpoolctl.
   </description>
   <maintainer email="maintainers@ntrl.dev">ntrl maintainers</maintainer>
   <license>Apache-2.0</license>

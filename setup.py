@@ -33,6 +33,7 @@ setup(
         "scikit-fmm>=2023.4",
         "matplotlib>=3.7",
         "tqdm>=4.60",
+        "threadpoolctl>=3.1",
     ],
     extras_require={
         "ompl": ["ompl>=2.0"],

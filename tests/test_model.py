@@ -275,3 +275,24 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
         opt.step()
         m.eval()
         assert cost._np.stale(m)  # and set_goals at the top of the loop makes a new copy
+
+
+def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch):
+    """Threaded BLAS products beside torch's threads fight over the cores: the copy limits BLAS
+    to one thread for its own calls only."""
+    from threadpoolctl import threadpool_info
+
+    from ntrl_core.model.numpy_field import NumpyField
+
+    nf = NumpyField.of(TimeField(2, ModelConfig(**SMALL)))
+    seen = []
+    inner = NumpyField._embed_tangent
+    monkeypatch.setattr(NumpyField, "_embed_tangent",
+                        lambda self, q: (seen.append([i["num_threads"] for i in threadpool_info()]), inner(self, q))[1])
+    before = [i["num_threads"] for i in threadpool_info()]
+    assert before  # numpy's BLAS is found
+    q = np.zeros((3, 2), dtype=np.float32)
+    nf.time_and_grad(q, q + 0.1, nf.embed(q + 0.1), 1.0)
+    nf.embed_tangent(q)
+    assert seen and all(n == [1] * len(before) for n in seen)
+    assert [i["num_threads"] for i in threadpool_info()] == before

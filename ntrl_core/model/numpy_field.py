@@ -9,19 +9,31 @@ this copy only below a size limit.
 The copy covers metric models without a point-cloud encoder whose metric has a closed-form
 gradient (L1-of-L-infinity, Euclidean): ``NumpyField.of(model)`` gives None for the others. It
 holds the weights as they were when it was made; ``stale(model)`` says when they changed.
+
+Its matrix products run on one BLAS thread: numpy's OpenBLAS would otherwise spread the 64-point
+products over both cores, where its spinning threads and torch's fight over the same cores
+(MPPI indoors: 82 instead of 32 ms per plan at torch's 2 threads).
 """
 from __future__ import annotations
 
 import math
+from functools import cache
 from typing import TYPE_CHECKING
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 from torch import nn
 
 from .metrics import Euclidean, L1LInf
 
 if TYPE_CHECKING:
     from .timefield import TimeField
+
+
+@cache
+def _blas() -> ThreadpoolController:
+    """The BLAS libraries loaded in this process (found once: it walks the loaded libraries)."""
+    return ThreadpoolController()
 
 
 def _weights_version(model: nn.Module) -> int:
@@ -73,6 +85,16 @@ class NumpyField:
     # --- the network -----------------------------------------------------------------------
     def embed(self, q: np.ndarray) -> np.ndarray:
         """q: (n, dof) -> f(q): (n, latent)."""
+        with _blas().limit(limits=1, user_api="blas"):
+            return self._embed(q)
+
+    def embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """q: (n, dof) -> (f (n, latent), df/dq (n, dof, latent)), forward-mode like the torch
+        model's embed_tangent."""
+        with _blas().limit(limits=1, user_api="blas"):
+            return self._embed_tangent(q)
+
+    def _embed(self, q: np.ndarray) -> np.ndarray:
         z = q.astype(np.float32, copy=False) @ self.B
         x = np.concatenate([np.sin(z), np.cos(z)], axis=-1)
         u = np.sin(x @ self.gate_u[0] + self.gate_u[1])
@@ -85,9 +107,7 @@ class NumpyField:
             h = h + a * (np.sin(z @ l3[0] + l3[1]) - h)
         return h @ self.out[0] + self.out[1]
 
-    def embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """q: (n, dof) -> (f (n, latent), df/dq (n, dof, latent)), forward-mode like the torch
-        model's embed_tangent."""
+    def _embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = q.astype(np.float32, copy=False) @ self.B
         s, c = np.sin(z), np.cos(z)
         x = np.concatenate([s, c], axis=-1)
@@ -126,7 +146,8 @@ class NumpyField:
                       ) -> tuple[np.ndarray, np.ndarray]:
         """The planners' cost max(T, floor |x - goal|) and its gradient in x, as the torch
         ``field_time_and_grad``. x, goals: (n, dof); fg: (n, latent) -> (T (n,), dT/dx (n, dof))."""
-        fx, tf = self.embed_tangent(x)
+        with _blas().limit(limits=1, user_api="blas"):
+            fx, tf = self._embed_tangent(x)
         diff = fx - fg
         if self.metric == "l1linf":
             dg = diff.reshape(len(x), self.groups, self.group_size)
