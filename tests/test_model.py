@@ -287,12 +287,15 @@ def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch)
     nf = NumpyField.of(TimeField(2, ModelConfig(**SMALL)))
     seen = []
     inner = NumpyField._embed_tangent
-    monkeypatch.setattr(NumpyField, "_embed_tangent",
-                        lambda self, q: (seen.append([i["num_threads"] for i in threadpool_info()]), inner(self, q))[1])
-    before = [i["num_threads"] for i in threadpool_info()]
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    monkeypatch.setattr(NumpyField, "_embed_tangent", lambda self, q: (seen.append(blas_threads()), inner(self, q))[1])
+    before = blas_threads()
     assert before  # numpy's BLAS is found
     q = np.zeros((3, 2), dtype=np.float32)
     nf.time_and_grad(q, q + 0.1, nf.embed(q + 0.1), 1.0)
     nf.embed_tangent(q)
     assert seen and all(n == [1] * len(before) for n in seen)
-    assert [i["num_threads"] for i in threadpool_info()] == before
+    assert blas_threads() == before

@@ -136,9 +136,11 @@ class MarchConfig:
     #: march from both ends (T is symmetric, so the same field serves the reverse problem) and
     #: join the heads when they meet: a local minimum stops a problem only if it traps both ends
     bidirectional: bool = True
-    #: the reverse problem starts after this many iterations, so that the many problems the
-    #: forward march solves at once cost nothing extra
-    reverse_after: int = 10
+    #: the reverse problem starts after this many iterations (so that problems the forward
+    #: march solves at once cost nothing extra). 0, since a second head costs little more than
+    #: one (a certificate call joins both heads to their goals and to each other): the marches
+    #: meet halfway, 9-24 % less time on average and medians as low or lower (docs/RESULTS.md 2g)
+    reverse_after: int = 0
     #: a head whose net move over stall_window iterations is below stall_distance or below
     #: stall_ratio of the way it travelled (it stopped, or it oscillates) sits in a local minimum
     #: of the field; it then jumps, along a certified straight segment, to the point of lowest T
@@ -167,14 +169,19 @@ def clearance_of(robot: Robot, x: Tensor) -> Tensor:
     return robot.clearance(x.reshape(-1, x.shape[-1])).reshape(shp)
 
 
-def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig) -> tuple[Tensor, Tensor]:
-    """x, g: (P, dof) -> (joined (P,) bool, clearance at x (P,)).
+def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig, pairs: tuple[Tensor, Tensor] | None = None
+               ) -> tuple[Tensor, Tensor, Tensor | None]:
+    """x, g: (P, dof) -> (joined (P,) bool, clearance at x (P,), heads joined (K,) bool or None).
 
     joined: the straight segment x->g is certified by clearance samples (one clearance call).
+    pairs: (a, b) (K,) positions in x of heads to join to each other in the same call.
     """
+    P = len(x)
+    if pairs is not None:
+        x, g = torch.cat([x, x[pairs[0]]]), torch.cat([g, x[pairs[1]]])
     ok, c = _sampled_segments(robot, x, g, cfg.connect_samples, cfg.connect_margin)
-    near = (g - x).norm(dim=-1) <= cfg.connect_radius
-    return near & ok, c[:, 0]
+    ok = ok & ((g - x).norm(dim=-1) <= cfg.connect_radius)
+    return ok[:P], c[:P, 0], None if pairs is None else ok[P:]
 
 
 def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, samples: int = 9) -> Tensor:
@@ -266,12 +273,14 @@ def march(
     # no_grad, not inference_mode: goal embeddings made here may enter a gradient step later
     with torch.no_grad():
         for it in range(cfg.max_iters + 1):
-            # Try the straight join first: in free space this ends the problem at once.
-            done, c = joins_goal(robot, x, g, cfg)
+            # Try the straight join first: in free space this ends the problem at once. Pairs
+            # march together only once awake; their heads' join shares the certificate call.
+            pairs = _pairs(idx, part) if part is not None and sleeping is None else None
+            done, c, joined = joins_goal(robot, x, g, cfg, pairs)
             if bool(done.any()):
                 reached[idx[done].cpu().numpy()] = True
-            if part is not None and sleeping is None:  # pairs march together only once awake
-                done = done | _meets_partner(robot, x, idx, part, done, cfg, met)
+            if pairs is not None:
+                done = done | _meets_partner(idx, part, pairs, joined, done, met)
             if bool(done.any()):
                 seconds[idx[done].cpu().numpy()] = time.perf_counter() - t0
                 keep = ~done
@@ -349,8 +358,8 @@ def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Te
         finally:
             cost.set_goals(g)
     T = torch.nan_to_num(T, nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
-    ok, _ = joins_goal(robot, h.repeat_interleave(M, dim=0), cand[:, 1:].reshape(R * M, dof),
-                       dataclasses.replace(cfg, connect_radius=math.inf))
+    ok, _, _ = joins_goal(robot, h.repeat_interleave(M, dim=0), cand[:, 1:].reshape(R * M, dof),
+                          dataclasses.replace(cfg, connect_radius=math.inf))
     okm = ok.reshape(R, M)
     T_c = torch.where(okm, T[:, 1:], torch.full_like(T[:, 1:], math.inf))
     best = T_c.argmin(dim=1)
@@ -397,26 +406,32 @@ def _wake(robot: Robot, sleeping: dict, idx: Tensor, x: Tensor, g: Tensor, state
     return torch.cat([idx, w]), torch.cat([x, xw]), torch.cat([g, G[w]]), state, torch.cat([c, cw])
 
 
-def _meets_partner(robot: Robot, x: Tensor, idx: Tensor, part: Tensor, done: Tensor,
-                   cfg: MarchConfig, met: np.ndarray) -> Tensor:
-    """(A,) bool: active problems whose pair ends now, because the partner just reached its goal
-    or the two heads join with a certified segment (then both are marked in ``met``)."""
-    pos = torch.full((len(part),), -1, dtype=torch.long, device=x.device)
-    pos[idx] = torch.arange(len(idx), device=x.device)
+def _pairs(idx: Tensor, part: Tensor) -> tuple[Tensor, Tensor]:
+    """Positions (a, b) among the active problems idx (A,) of each pair whose two problems are
+    both active, a the one with the smaller id."""
+    pos = torch.full((len(part),), -1, dtype=torch.long, device=idx.device)
+    pos[idx] = torch.arange(len(idx), device=idx.device)
     pp = pos[part[idx]]  # the partner's position among the active problems, -1 if asleep
-    partner_done = (pp >= 0) & done[pp.clamp_min(0)]
-    first = (pp >= 0) & (idx < part[idx]) & ~done & ~partner_done
-    hit = torch.zeros_like(done)
-    if bool(first.any()):
-        a = torch.nonzero(first).squeeze(1)
-        b = pp[a]
-        joined, _ = joins_goal(robot, x[a], x[b], cfg)
-        a, b = a[joined], b[joined]
-        hit[a] = True
-        hit[b] = True
-        met[idx[a].cpu().numpy()] = True
-        met[idx[b].cpu().numpy()] = True
-    return partner_done | hit
+    a = torch.nonzero((pp >= 0) & (idx < part[idx])).squeeze(1)
+    return a, pp[a]
+
+
+def _meets_partner(idx: Tensor, part: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, done: Tensor,
+                   met: np.ndarray) -> Tensor:
+    """(A,) bool: active problems whose pair ends now, because the partner just reached its goal
+    or the two heads joined (joined (K,) over ``pairs``; then both are marked in ``met``)."""
+    a, b = pairs
+    ends = torch.zeros_like(done)
+    ends[a] = done[b]
+    ends[b] = done[a]
+    hit = joined & ~done[a] & ~done[b]
+    if bool(hit.any()):
+        ha, hb = a[hit], b[hit]
+        ends[ha] = True
+        ends[hb] = True
+        met[idx[ha].cpu().numpy()] = True
+        met[idx[hb].cpu().numpy()] = True
+    return ends
 
 
 def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: float) -> Tensor:
