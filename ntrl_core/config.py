@@ -40,6 +40,11 @@ class TrainConfig:
     #: torch.compile the loss (1.5x per step on a 2-core CPU at width 128, ~30 s to compile:
     #: worth it for runs of more than a few hundred steps)
     compile: bool = False
+    #: how the loss gets grad_q T (the same values either way): "autograd", a double backward,
+    #: 1.4-1.9x faster per epoch on a 2-core CPU than "tangent", forward tangents through each
+    #: layer with no double backward, which is what torch.compile needs (docs/RESULTS.md 3g);
+    #: "auto": tangent when compiling, else autograd
+    input_grad: str = "auto"
     seed: int = 0
     #: log the error against fast marching every N epochs (0 = never; costs one grid solve)
     eval_every: int = 0
@@ -89,11 +94,15 @@ class RunConfig:
 
     def check(self) -> None:
         """Raise ConfigError for settings that are spelled right but cannot work."""
-        choices = {("loss", "td_cost"): ("start", "path"), ("train", "lr_schedule"): ("cosine", "constant")}
+        choices = {("loss", "td_cost"): ("start", "path"), ("train", "lr_schedule"): ("cosine", "constant"),
+                   ("train", "input_grad"): ("auto", "autograd", "tangent")}
         for (section, key), allowed in choices.items():
             value = getattr(getattr(self, section), key)
             if value not in allowed:
                 raise ConfigError(f"{section}.{key} must be one of {', '.join(allowed)}; got {value!r}")
+        if self.train.compile and self.train.input_grad == "autograd":
+            raise ConfigError("train.compile needs train.input_grad 'tangent' or 'auto': torch.compile "
+                              "cannot trace autograd's double backward")
         if not isinstance(self.loss.td_points, int) or self.loss.td_points < 2:
             raise ConfigError(f"loss.td_points must be an integer of at least 2; got {self.loss.td_points!r}")
 

@@ -82,12 +82,18 @@ def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
 
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
-              ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None
-              ) -> tuple[Tensor, dict[str, Tensor]]:
+              ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
+              input_grad: str = "tangent") -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
 
-    lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path"."""
-    t, gs, gg, fs, fg = model.time_grad_embed(batch.qs, batch.qg, ctx)
+    lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path".
+    input_grad: "tangent" (forward tangents) or "autograd" (double backward) for grad_q T."""
+    if input_grad == "autograd":
+        t, gs, gg, fs, fg = model.time_and_grad_autograd(batch.qs, batch.qg, ctx, with_embeddings=True)
+    elif input_grad == "tangent":
+        t, gs, gg, fs, fg = model.time_grad_embed(batch.qs, batch.qg, ctx)
+    else:
+        raise ValueError(f"input_grad must be 'tangent' or 'autograd', got {input_grad!r}")
     zero = torch.zeros_like(t)
     total = zero
     parts: dict[str, Tensor] = {}

@@ -82,10 +82,12 @@ def train(
     per_scene = max(1, tc.batch_size // len(robots))
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
 
-    def loss_fn(batch: Batch, lower, upper, ctx, sp):
-        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp)
+    # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
+    input_grad = tc.input_grad if tc.input_grad != "auto" else ("tangent" if tc.compile else "autograd")
 
-    # possible because grad_q T comes from forward tangents: no double backward in the graph
+    def loss_fn(batch: Batch, lower, upper, ctx, sp):
+        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad)
+
     step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
 
     out = Path(out_dir) if out_dir else None

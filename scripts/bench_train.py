@@ -1,6 +1,7 @@
-"""Benchmark 3a: training throughput (sample pairs per second) of one NTRL step, before and
-after the speed work: input gradients by double backward (before) vs hand-written tangents
-(after), eager vs torch.compile, width 256 (the demo) vs 128 (our CPU default).
+"""Benchmark 3a: training throughput (sample pairs per second) of one NTRL step: input
+gradients by double backward (the demo's way, and since docs/RESULTS.md 3g the default on CPU)
+vs hand-written forward tangents, eager vs torch.compile (tangents only), width 256 (the demo)
+vs 128 (our CPU default).
 
     python scripts/bench_train.py [--dof 2] [--steps 5] [--device cpu] [--json out.json]
 """
@@ -31,15 +32,13 @@ def make_batch(n: int, dof: int, device: str) -> Batch:
 def bench(width: int, grad_path: str, compiled: bool, dof: int, steps: int, batch: int, device: str) -> dict:
     torch.manual_seed(0)
     model = TimeField(dof, ModelConfig(width=width)).to(device)
-    if grad_path == "autograd":
-        model.time_grad_embed = lambda qs, qg, ctx=None: model.time_and_grad_autograd(qs, qg, ctx, with_embeddings=True)
     opt = torch.optim.AdamW(model.parameters(), lr=5e-4)
     b = make_batch(batch, dof, device)
     lo, hi = torch.full((dof,), -0.5, device=device), torch.full((dof,), 0.5, device=device)
     cfg = LossConfig()
 
     def loss_fn(bb):
-        return ntrl_loss(model, bb, cfg, lo, hi)[0]
+        return ntrl_loss(model, bb, cfg, lo, hi, input_grad=grad_path)[0]
 
     fn = torch.compile(loss_fn) if compiled else loss_fn
 

@@ -262,7 +262,9 @@ def test_config_rejects_unknown_keys(tmp_path):
 
 @pytest.mark.parametrize("text, match", [("loss: {td_cost: mid}", "td_cost"),
                                          ("loss: {td_points: 1}", "td_points"),
-                                         ("train: {lr_schedule: linear}", "lr_schedule")])
+                                         ("train: {lr_schedule: linear}", "lr_schedule"),
+                                         ("train: {input_grad: finite}", "input_grad"),
+                                         ("train: {compile: true, input_grad: autograd}", "compile")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
@@ -318,3 +320,20 @@ def test_the_epoch_that_ends_a_time_budgeted_run_is_evaluated(tmp_path):
     _, records = train(robot, samples, cfg, tmp_path / "run", progress=False,
                        evaluator=lambda m: calls.append(1) or {"rel_error": 0.5})
     assert len(records) < 1000 and len(calls) == 1 and "rel_error" in records[-1]
+
+
+def test_the_loss_is_the_same_whichever_way_it_gets_grad_t():
+    """train.input_grad picks autograd's double backward or forward tangents for grad_q T: the
+    loss and its weight gradients must not depend on it."""
+    m = TimeField(2, ModelConfig(n_freq=16, width=32, blocks=2, latent=64)).double()
+    b = _free_batch()
+    out = {}
+    for how in ("tangent", "autograd"):
+        m.zero_grad()
+        loss, _ = ntrl_loss(m, b, LossConfig(), LO, HI, input_grad=how)
+        loss.backward()
+        out[how] = (loss.detach(), torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
+    torch.testing.assert_close(out["tangent"][0], out["autograd"][0], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out["tangent"][1], out["autograd"][1], rtol=1e-7, atol=1e-10)
+    with pytest.raises(ValueError, match="input_grad"):
+        ntrl_loss(m, b, LossConfig(), LO, HI, input_grad="finite")
