@@ -256,6 +256,12 @@ def test_cloud_brute_force_default_radius_and_gradcheck(tmp_path):
     want = np.linalg.norm(x[:, None] - p[None], axis=-1).min(1) - pc.radius
     np.testing.assert_allclose(pc.exact_distance(x), want, atol=1e-12)
     np.testing.assert_allclose(pc.distance(torch.tensor(x)).numpy(), want, atol=1e-12)
+    from ntrl_core.scene.base import query_workers
+
+    assert query_workers(300) == 1 and query_workers(5000) == -1  # threads only for large queries
+    xl = rng.uniform(-1.5, 1.5, (5000, 3))  # the threaded query gives the same answers
+    np.testing.assert_allclose(pc.exact_distance(xl), np.linalg.norm(xl[:, None] - p[None], axis=-1).min(1) - pc.radius,
+                               atol=1e-12)
     xt = torch.tensor(x[:20], requires_grad=True)
     assert torch.autograd.gradcheck(pc.distance, (xt,), eps=1e-7, atol=1e-6)
     s = pc.surface_samples(200, rng)

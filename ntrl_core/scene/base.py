@@ -18,6 +18,14 @@ from torch import Tensor
 _NUMPY_MAX = 2048
 
 
+def query_workers(n: int) -> int:
+    """KD-tree ``workers`` for a query of n points: threads only where they pay. Starting them
+    costs about 0.2 ms per call, more than a planner's queries of a few dozen points take
+    (cloud queries of 2-300 points: 0.24-0.36 ms threaded, 0.01-0.12 ms on one thread); they
+    win from about 4000 points (docs/RESULTS.md 2g)."""
+    return -1 if n >= 4000 else 1
+
+
 class SceneError(ValueError):
     """A scene file or scene description is malformed (message is meant for the user)."""
 

@@ -8,7 +8,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from .base import SceneError
+from .base import SceneError, query_workers
 
 
 def load_points(path: str | Path) -> np.ndarray:
@@ -58,7 +58,7 @@ class PointCloud:
         self.tree = cKDTree(p)
         if radius is None:
             if len(p) > 1:
-                d, _ = self.tree.query(p, k=2, workers=-1)
+                d, _ = self.tree.query(p, k=2, workers=query_workers(len(p)))
                 radius = 0.5 * float(np.median(d[:, 1]))
             else:
                 radius = 0.0
@@ -84,14 +84,15 @@ class PointCloud:
     def distance(self, x: Tensor) -> Tensor:
         """x: (B, dim) -> (B,) signed distance |x - p| - r, differentiable in x."""
         with torch.no_grad():
-            _, i = self.tree.query(x.detach().to("cpu", torch.float64).numpy(), k=1, workers=-1)
+            _, i = self.tree.query(x.detach().to("cpu", torch.float64).numpy(), k=1, workers=query_workers(len(x)))
         p = self._points_t(x.dtype, x.device)[torch.as_tensor(i, device=x.device)]
         v = x - p
         return torch.sqrt((v * v).sum(-1).clamp_min(torch.finfo(x.dtype).tiny)) - self.radius
 
     def exact_distance(self, x: np.ndarray) -> np.ndarray:
         """x: (N, dim) -> (N,) float64."""
-        d, _ = self.tree.query(np.asarray(x, dtype=np.float64).reshape(-1, self.dim), k=1, workers=-1)
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.dim)
+        d, _ = self.tree.query(x, k=1, workers=query_workers(len(x)))
         return d - self.radius
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:

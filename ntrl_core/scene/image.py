@@ -22,7 +22,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from .base import SceneError
+from .base import SceneError, query_workers
 
 _K0 = 8
 
@@ -134,7 +134,7 @@ class OccupancyImage:
         todo = np.arange(len(p))
         k = min(_K0, n)
         while len(todo):
-            dd, ii = tree.query(p[todo], k=k, workers=-1)
+            dd, ii = tree.query(p[todo], k=k, workers=query_workers(len(todo)))
             if k == 1:
                 dd, ii = dd[:, None], ii[:, None]
             rd = _rect_distance(p[todo, None, :], centres[ii], self.half)

@@ -23,7 +23,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from .base import SceneError
+from .base import SceneError, query_workers
 
 _K0 = 16
 
@@ -218,7 +218,7 @@ class TriangleMesh:
     def _candidates(self, xs: np.ndarray, radius: np.ndarray, j: int) -> tuple[np.ndarray, np.ndarray]:
         """(point index, triangle index) pairs with |x - c_t| - rho_t <= radius, bucket j."""
         tree, tids = self._buckets[j]
-        lists = tree.query_ball_point(xs, radius + self._bucket_rho[j] + 1e-12, workers=-1)
+        lists = tree.query_ball_point(xs, radius + self._bucket_rho[j] + 1e-12, workers=query_workers(len(xs)))
         cnt = np.fromiter((len(li) for li in lists), dtype=np.int64, count=len(xs))
         loc = np.fromiter((t for li in lists for t in li), dtype=np.int64, count=int(cnt.sum()))
         pid, tid = np.repeat(np.arange(len(xs)), cnt), tids[loc]
@@ -241,7 +241,7 @@ class TriangleMesh:
             xs = x[s : s + chunk]
             seeds = []
             for tree, tids in self._buckets:
-                _, ii = tree.query(xs, k=min(4, len(tids)), workers=-1)
+                _, ii = tree.query(xs, k=min(4, len(tids)), workers=query_workers(len(xs)))
                 seeds.append(tids[ii.reshape(len(xs), -1)])
             seeds = np.concatenate(seeds, axis=1)
             t = self.triangles[seeds]
@@ -293,7 +293,7 @@ class TriangleMesh:
             _, p, n = self.closest(xn)
             pt = torch.as_tensor(p, dtype=x.dtype, device=x.device)
         else:
-            _, i = self._sample_tree.query(xn, k=1, eps=self.query_eps, workers=-1)
+            _, i = self._sample_tree.query(xn, k=1, eps=self.query_eps, workers=query_workers(len(xn)))
             p, n = self.samples[i], self._sample_normal[i]
             key = (x.dtype, x.device)
             if key not in self._cache:
