@@ -90,7 +90,7 @@ class PointRobot:
     def exact_is_cheap(self) -> bool:
         """exact_clearance is no dearer than clearance on a few dozen points (true when every
         obstacle's torch distance is exact anyway)."""
-        return all(getattr(ob, "torch_exact", False) for ob in self.scene.obstacles)
+        return self.scene.torch_exact
 
     def with_obstacles(self, points: np.ndarray, radius: float | None = None) -> PointRobot:
         """The same robot in its scene plus obstacle points (N, dof), scene units, each a ball of

@@ -131,13 +131,18 @@ class Scene:
         return np.asarray(u, dtype=np.float64) * self.scale + self.center
 
     # --- clearance -----------------------------------------------------------------------
+    @property
+    def torch_exact(self) -> bool:
+        """Every obstacle's torch distance is its exact distance (see the Obstacle protocol)."""
+        return all(getattr(ob, "torch_exact", False) for ob in self.obstacles)
+
     def clearance(self, u: Tensor) -> Tensor:
         """Signed clearance to walls and obstacles in unit coordinates. u: (B, dim) -> (B,).
 
         Differentiable in u (the obstacle kinds' torch distances); negative in collision.
         """
         if (len(u) <= _NUMPY_MAX and u.device.type == "cpu" and not (u.requires_grad and torch.is_grad_enabled())
-                and all(getattr(ob, "torch_exact", False) for ob in self.obstacles)):
+                and self.torch_exact):
             # the planners' certificates: a few dozen points per call, where each torch op's
             # dispatch costs more than its arithmetic; numpy gives the same exact values 2-4x
             # sooner (docs/RESULTS.md 2g)
