@@ -137,6 +137,10 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         cfg.loss.td_cost = "path"
         cfg.loss.td_points = 5
         cfg.loss.w_td = 3e-3
+    if kind == "maze":
+        # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
+        # lower on two seeds each (docs/RESULTS.md 3g)
+        cfg.samples.n_pairs = 1_000_000
     if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1

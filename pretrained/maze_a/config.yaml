@@ -34,7 +34,7 @@ speed:
   reshape_a: 1.025
   safety_margin: 0.0
 samples:
-  n_pairs: 100000
+  n_pairs: 1000000
   near_fraction: 0.5
   goal_radius: null
   seed: 0
@@ -55,6 +55,7 @@ train:
   device: cpu
   threads: 2
   compile: false
+  input_grad: auto
   seed: 0
   eval_every: 50
   eval_grid: 64
