@@ -89,14 +89,16 @@ class Run:
         speed = SpeedField(robot, cfg.speed, scene.kind)
         return cls(p, scene, robot, speed, model, cfg)
 
-    def cost_to_go(self, floor: float = 1.0) -> FieldCostToGo:
-        """The field as the planners see it: max(T, floor * |x - goal|) (FieldCostToGo)."""
+    def cost_to_go(self, floor: float = 1.0, numpy_max: int = 32) -> FieldCostToGo:
+        """The field as the planners see it: max(T, floor * |x - goal|) (FieldCostToGo;
+        numpy_max: its numpy copy's batch limit, 0: torch only)."""
         ctx = None
         if self.model.encoder is not None:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
             with torch.no_grad():
                 ctx = self.model.encode_cloud(cloud)
-        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor, grad_fn=self.compiled_grad)
+        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor, grad_fn=self.compiled_grad,
+                             numpy_max=numpy_max)
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and
@@ -113,7 +115,7 @@ class Run:
         t0 = time.perf_counter()
         fn = torch.compile(self.model.embed, dynamic=True)
         self.compiled_grad = torch.compile(field_time_and_grad, dynamic=True)
-        cost = self.cost_to_go()
+        cost = self.cost_to_go(numpy_max=0)  # the numpy copy would answer the small warm-up calls
         for n in sizes:
             # made outside inference mode, as the planners' are: dynamo guards on the difference
             q = torch.zeros(n, self.model.dof)

@@ -162,7 +162,8 @@ def test_compiled_inference_matches_eager():
     assert fast.embed is run.embed and fast.embed is not run.model.embed
     assert fast.grad_fn is run.compiled_grad and eager.grad_fn is field_time_and_grad  # the step, compiled
     # small CPU batches would take the numpy copy: check the compiled functions themselves
-    fast = FieldCostToGo(run.model, embed=run.embed, grad_fn=run.compiled_grad, numpy_max=0)
+    fast = run.cost_to_go(numpy_max=0)
+    assert fast._np is None and fast.grad_fn is run.compiled_grad
     fast.set_goals(gs)
     for a, b in zip(fast.time_and_grad(xs), tg_eager):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
@@ -257,6 +258,17 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     cost = FieldCostToGo(m)
     numpy_off = FieldCostToGo(m, numpy_max=0)
     assert cost._np is not None and numpy_off._np is None
+    calls = []
+    inner_tg, inner_emb = cost._np.time_and_grad, cost._np.embed
+    cost._np.time_and_grad = lambda *a: (calls.append("grad"), inner_tg(*a))[1]
+    cost._np.embed = lambda q: (calls.append(len(q)), inner_emb(q))[1]
+    cost.set_goals(torch.zeros(32, 2))
+    cost.time_and_grad(torch.zeros(32, 2))  # at the limit: the copy
+    cost.set_goals(torch.zeros(40, 2))
+    cost.time_and_grad(torch.zeros(40, 2))  # above it: torch
+    cost.time(torch.zeros(40, 3, 2))  # 120 rollout points <= 4 x 32: the copy
+    cost.time(torch.zeros(40, 4, 2))  # 160: torch
+    assert calls == ["grad", 120]
     gen = torch.Generator().manual_seed(1)
     g, x = torch.rand(3, 2, generator=gen) - 0.5, torch.rand(3, 2, generator=gen) - 0.5
     xs = torch.rand(3, 5, 2, generator=gen) - 0.5

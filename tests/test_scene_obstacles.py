@@ -327,6 +327,9 @@ def test_scene_clearance_small_no_grad_batches_take_the_exact_path_with_the_same
     sc = Scene(3, [0, 0, 0], [4, 4, 4], [bx, pc])
     u = torch.tensor(sc.to_unit(rng.uniform(0, 4, (3000, 3))), dtype=torch.float32)
     want = sc.exact_clearance(u.double().numpy())
+    calls = []
+    exact = sc.exact_clearance
+    sc.exact_clearance = lambda q: (calls.append(len(q)), exact(q))[1]
     with torch.no_grad():
         small = sc.clearance(u[:40])  # numpy path
         large = sc.clearance(u)  # torch path (above the size limit)
@@ -340,6 +343,7 @@ def test_scene_clearance_small_no_grad_batches_take_the_exact_path_with_the_same
     np.testing.assert_allclose(c.detach().numpy(), want[:40], atol=1e-6)
     with torch.inference_mode():
         np.testing.assert_allclose(sc.clearance(u[:40]).numpy(), want[:40], atol=1e-6)
+    assert calls == [40, 40]  # the no-grad and inference calls; not the large one, not the graded one
     m = _mesh_parts()
     mesh = TriangleMesh(m.vertices * 0.5 + 2.0, m.faces, n_samples=500)
     assert not mesh.torch_exact and TriangleMesh(m.vertices, m.faces, n_samples=500, torch_mode="exact").torch_exact

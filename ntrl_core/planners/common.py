@@ -280,7 +280,7 @@ def march(
             if bool(done.any()):
                 reached[idx[done].cpu().numpy()] = True
             if pairs is not None:
-                done = done | _meets_partner(idx, part, pairs, joined, done, met)
+                done = done | _meets_partner(idx, pairs, joined, done, met)
             if bool(done.any()):
                 seconds[idx[done].cpu().numpy()] = time.perf_counter() - t0
                 keep = ~done
@@ -416,8 +416,7 @@ def _pairs(idx: Tensor, part: Tensor) -> tuple[Tensor, Tensor]:
     return a, pp[a]
 
 
-def _meets_partner(idx: Tensor, part: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, done: Tensor,
-                   met: np.ndarray) -> Tensor:
+def _meets_partner(idx: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, done: Tensor, met: np.ndarray) -> Tensor:
     """(A,) bool: active problems whose pair ends now, because the partner just reached its goal
     or the two heads joined (joined (K,) over ``pairs``; then both are marked in ``met``)."""
     a, b = pairs
