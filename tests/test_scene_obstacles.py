@@ -316,6 +316,35 @@ def test_many_boxes_across_chunks_match_brute_force():
     np.testing.assert_array_equal(a.exact_distance(x2), want2)  # the identity frame adds no rounding
 
 
+@pytest.mark.parametrize("dim,rotated", [(3, False), (3, True), (2, False), (2, True)])
+def test_candidate_grid_is_exact_near_surfaces_and_outside_the_grid(dim, rotated):
+    """Large batches meet only their grid cell's candidate boxes: the same distances as against
+    every box, for points on and just off the surfaces (where the nearest box changes), inside
+    boxes, and far outside the grid (those take the all-boxes path in the same call)."""
+    rng = np.random.default_rng(7 + dim)
+    m = 40
+    kw = {}
+    if rotated:
+        if dim == 3:
+            q = rng.normal(size=(m, 4))
+            kw["quaternion"] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        else:
+            kw["angle"] = rng.uniform(0, np.pi, m)
+    b = Boxes(rng.uniform(0, 10, (m, dim)), rng.uniform(0.1, 2.0, (m, dim)), **kw)
+    x = np.concatenate([
+        b.surface_samples(3000, rng) + rng.normal(scale=0.02, size=(3000, dim)),
+        rng.uniform(-1, 11, (3000, dim)),
+        rng.uniform(-40, 50, (500, dim)),  # mostly beyond the grid's margin
+    ])
+    want = np.min([_box_brute(x, b.center[k], b.size[k], b.rotation[k]) for k in range(m)], axis=0)
+    got = b.exact_distance(x)
+    grid = b._cache["grid"]
+    assert grid.count.mean() < m / 3  # it really prunes
+    assert 0 < (~grid.covers(x)).sum() < 500
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    np.testing.assert_allclose(b.exact_distance(x[:5]), want[:5], atol=1e-12)  # few points: every box
+
+
 def test_scene_clearance_small_no_grad_batches_take_the_exact_path_with_the_same_values():
     """Small no-grad queries (the planners' certificates) are answered by exact_clearance; large
     ones and those that need a gradient by the torch distances; all agree. A mesh whose torch

@@ -1,6 +1,8 @@
 """Boxes: M axis-aligned or rotated boxes with an exact, vectorised signed distance."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -9,6 +11,11 @@ from .base import SceneError
 
 #: (points x boxes) elements per chunk of exact_distance
 _CHUNK_ELEMS = 1 << 16
+#: exact_distance uses the candidate grid from this many (points x boxes) pairs and boxes on
+_GRID_MIN_PAIRS = 3000
+_GRID_MIN_BOXES = 8
+#: cells of the candidate grid along the longest axis of the boxes' extent
+_GRID_CELLS = 24
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -171,8 +178,27 @@ class Boxes:
         return x[:, None, :] - c[None]
 
     def exact_distance(self, x: np.ndarray) -> np.ndarray:
-        """Exact signed distance in float64. x: (N, dim) -> (N,)."""
+        """Exact signed distance in float64. x: (N, dim) -> (N,).
+
+        Batches of many points against many boxes go through a grid of candidate boxes
+        (``_CandidateGrid``): each point meets only the boxes that can be nearest to its cell.
+        """
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.dim)
+        if len(x) * len(self) >= _GRID_MIN_PAIRS and len(self) >= _GRID_MIN_BOXES:
+            grid = self._cache.get("grid")
+            if grid is None:
+                grid = self._cache["grid"] = _CandidateGrid(self)
+            inside = grid.covers(x)
+            if inside.all():
+                return grid.distance(x)
+            out = np.empty(len(x))
+            out[inside] = grid.distance(x[inside])
+            out[~inside] = self._all_boxes(x[~inside])
+            return out
+        return self._all_boxes(x)
+
+    def _all_boxes(self, x: np.ndarray) -> np.ndarray:
+        """exact_distance against every box. x: (N, dim) float64 -> (N,)."""
         out = np.empty(len(x))
         axes, off, half = self._axis_frames()
         # one contiguous (n, M) array per box axis, not an (n, M, dim) one: its last-axis slices
@@ -197,6 +223,11 @@ class Boxes:
             sq += np.minimum(top, 0, out=top)
             out[i : i + step] = sq.min(-1)
         return out
+
+    def _all_boxes_one(self, i: int, x: np.ndarray) -> np.ndarray:
+        """Exact signed distance to box i alone. x: (N, dim) -> (N,)."""
+        q = np.abs((x - self.center[i]) @ self.rotation[i]) - 0.5 * self.size[i]
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
 
     def _axis_frames(self) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
         """Per box axis k: (dim, M) directions, (M,) offsets and (M,) half sizes, so that the
@@ -238,3 +269,84 @@ class Boxes:
         u[np.arange(n), axis] = np.where(side == 1, 0.5, -0.5)
         local = u * self.size[box]
         return self.center[box] + np.einsum("ne,nde->nd", local, self.rotation[box])
+
+
+class _CandidateGrid:
+    """For each cell of a grid over the boxes (and a margin around them), the boxes that can be
+    the nearest one to some point of the cell; exact_distance then evaluates each point only
+    against its cell's boxes (indoors 2-3 of 26-37 on average).
+
+    Exact: a box b with lower bound lb(C, b) (the distance from cell C to b's bounding box, or
+    -inf if they touch) above U(C) = min over boxes of the largest SDF on C (the max over C's
+    corners: a box's SDF is convex) cannot be nearest anywhere in C, since there every point has
+    a box at distance <= U(C).
+    """
+
+    def __init__(self, boxes: Boxes) -> None:
+        d = boxes.dim
+        k = boxes.corners()
+        blo, bhi = k.min(axis=1), k.max(axis=1)  # (M, dim) bounding boxes
+        lo, hi = blo.min(axis=0), bhi.max(axis=0)
+        pad = 0.25 * (hi - lo).max()
+        lo, hi = lo - pad, hi + pad
+        size = (hi - lo).max() / _GRID_CELLS
+        n = np.maximum(1, np.ceil((hi - lo) / size - 1e-9).astype(np.intp))
+        self.lo, self.inv, self.n = lo, 1.0 / size, n
+        self.hi = lo + n * size
+        self.strides = np.array([int(np.prod(n[j + 1:])) for j in range(d)], dtype=np.intp)
+        nodes = np.stack(np.meshgrid(*[lo[j] + size * np.arange(n[j] + 1) for j in range(d)], indexing="ij"),
+                         -1).reshape(-1, d)
+        corners = list(itertools.product((0, 1), repeat=d))
+        U = np.full(tuple(n), np.inf)
+        for i in range(len(boxes)):  # box by box: memory stays at a few grid-sized arrays
+            sd = boxes._all_boxes_one(i, nodes).reshape(tuple(n + 1))
+            ub = sd[tuple(slice(0, n[j]) for j in range(d))]
+            for corner in corners[1:]:
+                ub = np.maximum(ub, sd[tuple(slice(c, c + n[j]) for j, c in enumerate(corner))])
+            np.minimum(U, ub, out=U)
+        clo = np.stack(np.meshgrid(*[lo[j] + size * np.arange(n[j]) for j in range(d)], indexing="ij"), -1)
+        cand = np.empty((U.size, len(boxes)), dtype=bool)
+        for i in range(len(boxes)):
+            gap = np.maximum(0.0, np.maximum(blo[i] - (clo + size), clo - bhi[i]))
+            lb = np.sqrt(np.square(gap).sum(-1))
+            lb[(gap == 0).all(-1)] = -np.inf  # the cell meets the box's bounding box
+            cand[:, i] = (lb <= U).reshape(-1)
+        self.count = cand.sum(axis=1).astype(np.intp)
+        self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]]).astype(np.intp)
+        self.boxes = np.nonzero(cand)[1].astype(np.intp)  # row-major: each cell's boxes in turn
+        self.center_t = [np.ascontiguousarray(boxes.center[:, j]) for j in range(d)]
+        self.half_t = [np.ascontiguousarray(0.5 * boxes.size[:, j]) for j in range(d)]
+        #: rotation_t[j][k]: (M,) entries R[j, k] of every box (None: axis-aligned)
+        self.rotation_t = ([[np.ascontiguousarray(boxes.rotation[:, j, k]) for k in range(d)] for j in range(d)]
+                           if boxes.rotated else None)
+
+    def covers(self, x: np.ndarray) -> np.ndarray:
+        """(N,) bool: the points lie in the grid."""
+        return np.all((x >= self.lo) & (x < self.hi), axis=1)
+
+    def distance(self, x: np.ndarray) -> np.ndarray:
+        """Exact signed distance of points inside the grid. x: (N, dim) -> (N,)."""
+        cell = (np.minimum(((x - self.lo) * self.inv).astype(np.intp), self.n - 1)) @ self.strides
+        cnt = self.count[cell]
+        first = np.cumsum(cnt) - cnt  # each point's first pair
+        pt = np.repeat(np.arange(len(x)), cnt)
+        box = self.boxes[np.repeat(self.start[cell] - first, cnt) + np.arange(len(pt))]
+        # one 1-D array per axis: gathers and reductions over (pairs, dim) arrays are 5-20x slower
+        rel = [x[:, j].take(pt) - self.center_t[j].take(box) for j in range(len(self.center_t))]
+        d = top = None
+        for k in range(len(rel)):
+            if self.rotation_t is None:
+                q = np.abs(rel[k])
+            else:
+                q = rel[0] * self.rotation_t[0][k].take(box)
+                for j in range(1, len(rel)):
+                    q += rel[j] * self.rotation_t[j][k].take(box)
+                np.abs(q, out=q)
+            q -= self.half_t[k].take(box)
+            top = q.copy() if top is None else np.maximum(top, q, out=top)
+            np.maximum(q, 0, out=q)
+            q *= q
+            d = q if d is None else np.add(d, q, out=d)
+        np.sqrt(d, out=d)
+        d += np.minimum(top, 0, out=top)
+        return np.minimum.reduceat(d, first)
