@@ -262,13 +262,13 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     inner_tg, inner_emb = cost._np.time_and_grad, cost._np.embed
     cost._np.time_and_grad = lambda *a: (calls.append("grad"), inner_tg(*a))[1]
     cost._np.embed = lambda q: (calls.append(len(q)), inner_emb(q))[1]
-    cost.set_goals(torch.zeros(32, 2))
-    cost.time_and_grad(torch.zeros(32, 2))  # at the limit: the copy
+    cost.set_goals(torch.zeros(32, 2))  # at the limit: the copy embeds the goals
+    cost.time_and_grad(torch.zeros(32, 2))  # and answers
     cost.set_goals(torch.zeros(40, 2))
     cost.time_and_grad(torch.zeros(40, 2))  # above it: torch
     cost.time(torch.zeros(40, 3, 2))  # 120 rollout points <= 4 x 32: the copy
     cost.time(torch.zeros(40, 4, 2))  # 160: torch
-    assert calls == ["grad", 120]
+    assert calls == [32, "grad", 120]
     gen = torch.Generator().manual_seed(1)
     g, x = torch.rand(3, 2, generator=gen) - 0.5, torch.rand(3, 2, generator=gen) - 0.5
     xs = torch.rand(3, 5, 2, generator=gen) - 0.5
@@ -294,9 +294,11 @@ def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch)
     to one thread for its own calls only."""
     from threadpoolctl import threadpool_info
 
+    from ntrl_core.model import numpy_field
     from ntrl_core.model.numpy_field import NumpyField
 
-    nf = NumpyField.of(TimeField(2, ModelConfig(**SMALL)))
+    model = TimeField(2, ModelConfig(**SMALL))
+    nf = NumpyField.of(model)
     seen = []
     inner = NumpyField._embed_tangent
 
@@ -311,3 +313,20 @@ def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch)
     nf.embed_tangent(q)
     assert seen and all(n == [1] * len(before) for n in seen)
     assert blas_threads() == before
+    # a planner holds one thread for a whole plan (FieldCostToGo.hold); calls inside it do not
+    # switch threads again, and the end of the plan restores them
+    cost = FieldCostToGo(model)
+    ctl = numpy_field._blas()
+    switches = []
+    inner_limit = ctl.limit
+    monkeypatch.setattr(ctl, "limit", lambda **kw: (switches.append(kw), inner_limit(**kw))[1])
+    seen.clear()
+    with cost.hold():
+        assert blas_threads() == [1] * len(before)
+        cost.set_goals(torch.zeros(2, 2))
+        cost.time_and_grad(torch.zeros(2, 2))
+        with cost.hold():  # re-entrant
+            cost._np.embed_tangent(q)
+        assert blas_threads() == [1] * len(before)
+    assert seen and all(n == [1] * len(before) for n in seen)
+    assert len(switches) == 1 and blas_threads() == before

@@ -17,6 +17,8 @@ products over both cores, where its spinning threads and torch's fight over the 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cache
 from typing import TYPE_CHECKING
 
@@ -70,6 +72,7 @@ class NumpyField:
             self.metric = "euclidean"
             self.eps = m.eps
         self.c = m.c
+        self._held = 0  # depth of one_blas_thread
 
     @classmethod
     def of(cls, model: TimeField) -> NumpyField | None:
@@ -82,16 +85,34 @@ class NumpyField:
     def stale(self, model: TimeField) -> bool:
         return _weights_version(model) != self.version
 
+    @contextmanager
+    def one_blas_thread(self) -> Iterator[None]:
+        """BLAS on one thread for the copy's products, re-entrant: a planner holds it for a whole
+        plan (FieldCostToGo.hold), since each threadpoolctl switch costs 0.01-0.1 ms."""
+        if self._held:
+            self._held += 1
+            try:
+                yield
+            finally:
+                self._held -= 1
+            return
+        with _blas().limit(limits=1, user_api="blas"):
+            self._held = 1
+            try:
+                yield
+            finally:
+                self._held = 0
+
     # --- the network -----------------------------------------------------------------------
     def embed(self, q: np.ndarray) -> np.ndarray:
         """q: (n, dof) -> f(q): (n, latent)."""
-        with _blas().limit(limits=1, user_api="blas"):
+        with self.one_blas_thread():
             return self._embed(q)
 
     def embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """q: (n, dof) -> (f (n, latent), df/dq (n, dof, latent)), forward-mode like the torch
         model's embed_tangent."""
-        with _blas().limit(limits=1, user_api="blas"):
+        with self.one_blas_thread():
             return self._embed_tangent(q)
 
     def _embed(self, q: np.ndarray) -> np.ndarray:
@@ -146,7 +167,7 @@ class NumpyField:
                       ) -> tuple[np.ndarray, np.ndarray]:
         """The planners' cost max(T, floor |x - goal|) and its gradient in x, as the torch
         ``field_time_and_grad``. x, goals: (n, dof); fg: (n, latent) -> (T (n,), dT/dx (n, dof))."""
-        with _blas().limit(limits=1, user_api="blas"):
+        with self.one_blas_thread():
             fx, tf = self._embed_tangent(x)
         diff = fx - fg
         if self.metric == "l1linf":

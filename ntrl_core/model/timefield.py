@@ -6,6 +6,7 @@ f = final linear o PirateNet trunk o [cross attention with cloud tokens] o Fouri
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 
@@ -190,9 +191,17 @@ class FieldCostToGo:
     @torch.inference_mode()
     def set_goals(self, goals: Tensor) -> None:
         self.goals = goals.detach().float()
-        self.fg = self.embed(self.goals, self.ctx)
         if self._np is not None and self._np.stale(self.model):  # the weights changed since
             self._np = type(self._np)(self.model)
+        if self._np is not None and len(goals) <= self.numpy_max and goals.device.type == "cpu":
+            self.fg = torch.from_numpy(self._np.embed(self.goals.numpy()))
+        else:
+            self.fg = self.embed(self.goals, self.ctx)
+
+    def hold(self) -> contextlib.AbstractContextManager:
+        """Keep the numpy copy's BLAS on one thread until the context ends (a planner holds it
+        for a whole plan instead of switching threads on every call)."""
+        return self._np.one_blas_thread() if self._np is not None else contextlib.nullcontext()
 
     def keep_goals(self, keep: Tensor) -> None:
         """Keep the goals where keep (P,) is True, in order, without embedding them again."""

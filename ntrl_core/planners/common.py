@@ -8,6 +8,7 @@ segment, to a nearby point of lower T.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -180,7 +181,8 @@ def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig, pairs: tupl
     if pairs is not None:
         x, g = torch.cat([x, x[pairs[0]]]), torch.cat([g, x[pairs[1]]])
     ok, c = _sampled_segments(robot, x, g, cfg.connect_samples, cfg.connect_margin)
-    ok = ok & ((g - x).norm(dim=-1) <= cfg.connect_radius)
+    if math.isfinite(cfg.connect_radius):
+        ok = ok & ((g - x).norm(dim=-1) <= cfg.connect_radius)
     return ok[:P], c[:P, 0], None if pairs is None else ok[P:]
 
 
@@ -191,6 +193,28 @@ def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, sa
     return _sampled_segments(robot, x, x_new, samples, margin)[0]
 
 
+def clearance_np(robot: Robot, x: np.ndarray, device: str = "cpu") -> np.ndarray:
+    """x: (A, dof) numpy -> (A,) float64 robot clearance: the exact one where it is cheap, else
+    the robot's torch clearance (what the torch planners certify with)."""
+    if getattr(robot, "exact_is_cheap", False):
+        return robot.exact_clearance(x)
+    with torch.no_grad():
+        c = robot.clearance(torch.as_tensor(x, dtype=torch.float32, device=device))
+    return c.double().cpu().numpy()
+
+
+def segments_certified_np(robot: Robot, x: np.ndarray, y: np.ndarray, margin: float, n: int = 9,
+                          device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """segments_certified on numpy arrays x, y: (A, dof) -> (clear (A,) bool, clearance at the
+    n samples (A, n) float64, the first at x)."""
+    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    s = np.linspace(0.0, 1.0, n)
+    pts = x[:, None, :] + s[None, :, None] * (y - x)[:, None, :]
+    c = clearance_np(robot, pts.reshape(-1, x.shape[1]), device).reshape(len(x), n)
+    need = L * np.linalg.norm(y - x, axis=-1) / (2 * (n - 1)) + margin
+    return (c > need[:, None]).all(axis=1), c
+
+
 def _sampled_segments(robot: Robot, x: Tensor, y: Tensor, n: int, margin: float) -> tuple[Tensor, Tensor]:
     """x, y: (A, dof) -> (clear (A,) bool, clearance at the n samples (A, n), the first at x).
     A segment is clear when every sample clears margin plus L times half the sample spacing,
@@ -199,12 +223,8 @@ def _sampled_segments(robot: Robot, x: Tensor, y: Tensor, n: int, margin: float)
     if getattr(robot, "exact_is_cheap", False) and x.device.type == "cpu":
         # in numpy against the exact geometry: half the time of the torch ops around the same
         # clearance call on these few points (docs/RESULTS.md 2g)
-        xn, yn = x.double().numpy(), y.double().numpy()
-        s = np.linspace(0.0, 1.0, n)
-        pts = xn[:, None, :] + s[None, :, None] * (yn - xn)[:, None, :]
-        cn = robot.exact_clearance(pts.reshape(-1, xn.shape[1])).reshape(len(xn), n)
-        need = L * np.linalg.norm(yn - xn, axis=-1) / (2 * (n - 1)) + margin
-        return torch.from_numpy((cn > need[:, None]).all(axis=1)), torch.from_numpy(cn).to(x.dtype)
+        ok, cn = segments_certified_np(robot, x.double().numpy(), y.double().numpy(), margin, n)
+        return torch.from_numpy(ok), torch.from_numpy(cn).to(x.dtype)
     s = torch.linspace(0.0, 1.0, n, dtype=x.dtype, device=x.device)
     c = clearance_of(robot, x[:, None, :] + s[None, :, None] * (y - x)[:, None, :])
     need = L * (y - x).norm(dim=-1) / (2 * (n - 1)) + margin
@@ -270,12 +290,14 @@ def march(
     # problem id; a reverse problem woken in mid-window starts from its start)
     anchor, travel = X0.clone(), torch.zeros(P, dtype=dt, device=dev)
     gen = torch.Generator(device=dev).manual_seed(0)
+    pairs, pairs_of = None, None  # the heads' pairs among the active problems, for which idx
     # no_grad, not inference_mode: goal embeddings made here may enter a gradient step later
     with torch.no_grad():
         for it in range(cfg.max_iters + 1):
             # Try the straight join first: in free space this ends the problem at once. Pairs
             # march together only once awake; their heads' join shares the certificate call.
-            pairs = _pairs(idx, part) if part is not None and sleeping is None else None
+            if part is not None and sleeping is None and idx is not pairs_of:  # the active set changed
+                pairs, pairs_of = _pairs(idx, part), idx
             done, c, joined = joins_goal(robot, x, g, cfg, pairs)
             if bool(done.any()):
                 reached[idx[done].cpu().numpy()] = True
@@ -420,6 +442,8 @@ def _meets_partner(idx: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, do
     """(A,) bool: active problems whose pair ends now, because the partner just reached its goal
     or the two heads joined (joined (K,) over ``pairs``; then both are marked in ``met``)."""
     a, b = pairs
+    if not bool(joined.any() or done.any()):  # most iterations: nothing to end
+        return torch.zeros_like(done)
     ends = torch.zeros_like(done)
     ends[a] = done[b]
     ends[b] = done[a]
@@ -435,18 +459,22 @@ def _meets_partner(idx: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, do
 
 def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: float) -> Tensor:
     """(A,) bool: the step of length ``step`` from a point of free radius ``free`` to x_new (A, dof)
-    is certified: x_new keeps the margin and the two free balls together cover the segment."""
+    is certified: x_new keeps the margin and the two free balls together cover the segment.
+    Numpy arrays in give numpy out (clearance_np)."""
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    c = clearance_of(robot, x_new)
+    c = clearance_np(robot, x_new) if isinstance(x_new, np.ndarray) else clearance_of(robot, x_new)
     return (c > margin) & (step <= free + c / L)
 
 
 def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_goal: Tensor | None = None) -> Tensor:
-    """Free radius (A,) -> per-problem step bound (A,).
+    """Free radius (A,) -> per-problem step bound (A,) (numpy in, numpy out).
 
     A step shorter than the free radius cannot collide, so free space takes long steps and tight
     spots short ones; near the goal the bound shrinks to the distance left (no overshoot).
     """
+    if isinstance(free, np.ndarray):
+        r = np.clip(gain * free, min_step, max_step)
+        return r if to_goal is None else np.minimum(r, np.maximum(to_goal, 1e-6))
     r = torch.clamp(gain * free, min=min_step, max=max_step)
     if to_goal is not None:
         r = torch.minimum(r, to_goal.clamp_min(1e-6))
@@ -480,9 +508,11 @@ def plan_by_march(
         if e is not None:
             results[p] = error_result(name, e, S[p], t0)
     if ok:
+        hold = getattr(cost, "hold", None)  # e.g. the numpy field's BLAS threads, once per plan
         try:
-            paths, reached, iters, how = _march_ok(robot, cost, S[ok], G[ok], step, init_state, cfg,
-                                                   t0 + limit)
+            with hold() if hold is not None else contextlib.nullcontext():
+                paths, reached, iters, how = _march_ok(robot, cost, S[ok], G[ok], step, init_state, cfg,
+                                                       t0 + limit)
         except (RuntimeError, ValueError, IndexError) as e:  # a broken cost: report, don't crash
             return [r or PlanResult(False, S[p][None], time.perf_counter() - t0, name,
                                     error=f"planner failed: {e}") for p, r in enumerate(results)]

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, plan_by_march, plan_one, safe_step, segments_certified, step_limit
+from .common import MarchConfig, plan_by_march, plan_one, safe_step, segments_certified_np, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -51,8 +51,8 @@ class GradientPlanner:
         self.robot = robot
         self.cost = cost
         self.cfg = cfg or GradientConfig()
-        self.gen = torch.Generator(device=self.cfg.march.device)
-        self.gen.manual_seed(self.cfg.seed)
+        #: the random steps that break a ridge's symmetry (host side, as the step's arithmetic)
+        self.rng = np.random.default_rng(self.cfg.seed)
 
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
         """start, goal: (dof,) unit coordinates."""
@@ -66,36 +66,48 @@ class GradientPlanner:
                              lambda S, G: ({}, False), cfg.march, cfg.shortcut)
 
     def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
-        """x, g: (A, dof); free: (A,) clearance / L -> x_new (A, dof)."""
+        """x, g: (A, dof); free: (A,) clearance / L -> x_new (A, dof).
+
+        The arithmetic runs in numpy on the host, whatever the device: on the one or two heads a
+        plan steps, torch's dispatch of these ~35 small ops cost 0.3 ms a step, more than the
+        field's own pass (docs/RESULTS.md 2h). Only the cost-to-go sees tensors.
+        """
         cfg = self.cfg
+        dev = cfg.march.device
         with torch.enable_grad():
             _, gr = self.cost.time_and_grad(x)
-        gr = torch.nan_to_num(gr.detach())
-        to_goal = (g - x).norm(dim=-1)
-        r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
-        gn = gr.norm(dim=-1)
-        u = -gr / gn.clamp_min(1e-12)[:, None]
-        x_new = x + r[:, None] * u
+        gr = np.nan_to_num(_host(gr))
+        xn, gn_, fr = _host(x), _host(g), _host(free)
+        to_goal = np.linalg.norm(gn_ - xn, axis=-1)
+        r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
+        gnorm = np.linalg.norm(gr, axis=-1)
+        u = -gr / np.maximum(gnorm, 1e-12)[:, None]
+        x_new = xn + r[:, None] * u
         m = cfg.march.margin
-        stuck = gn == 0
-        long = torch.zeros_like(stuck)
+        stuck = gnorm == 0
+        long = np.zeros_like(stuck)
         if cfg.long_gain > 0:
-            r_long = torch.minimum(torch.clamp(cfg.long_gain * free, max=cfg.long_max_step), to_goal)
+            r_long = np.minimum(np.minimum(cfg.long_gain * fr, cfg.long_max_step), to_goal)
             try_long = (r_long > 1.01 * r) & ~stuck
-            if bool(try_long.any()):
-                x_long = x + r_long[:, None] * u
-                long = try_long & segments_certified(self.robot, x, x_long, m, cfg.long_samples)
-                x_new = torch.where(long[:, None], x_long, x_new)
+            if try_long.any():
+                x_long = xn + r_long[:, None] * u
+                long = try_long & segments_certified_np(self.robot, xn, x_long, m, cfg.long_samples, dev)[0]
+                x_new = np.where(long[:, None], x_long, x_new)
         # A step into the margin means descent hit an obstacle (typically on a ridge of T, where
         # the gradient points straight at it): take a random step instead to break the symmetry.
         # Steps shorter than free - margin are safe by the Lipschitz bound and are not checked.
-        risky = (r > free - m) & ~long
-        if not bool((risky | stuck).any()):
-            return x_new
-        bad = stuck | (risky & ~safe_step(self.robot, x_new, r, free, m))
-        if bool(bad.any()):
-            z = torch.randn(x.shape, generator=self.gen, dtype=x.dtype, device=x.device)
-            x_rand = x + r[:, None] * z / z.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            x_new = torch.where(bad[:, None], x_rand, x_new)
-            bad = ~safe_step(self.robot, x_new, r, free, m) & ~long
-        return torch.where(bad[:, None], x, x_new)
+        risky = (r > fr - m) & ~long
+        if (risky | stuck).any():
+            bad = stuck | (risky & ~safe_step(self.robot, x_new, r, fr, m))
+            if bad.any():
+                z = self.rng.standard_normal(xn.shape)
+                x_rand = xn + r[:, None] * z / np.maximum(np.linalg.norm(z, axis=-1, keepdims=True), 1e-12)
+                x_new = np.where(bad[:, None], x_rand, x_new)
+                bad = ~safe_step(self.robot, x_new, r, fr, m) & ~long
+            x_new = np.where(bad[:, None], xn, x_new)
+        return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
+
+
+def _host(t: Tensor) -> np.ndarray:
+    """A tensor as a float64 numpy array on the host."""
+    return t.detach().to("cpu", torch.float64).numpy()
