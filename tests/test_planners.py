@@ -401,6 +401,22 @@ def test_default_shortcut_cuts_the_corners_the_greedy_pass_keeps() -> None:
     assert path_length(default) < 0.97 * path_length(greedy)
 
 
+def test_corner_pairs_straddle_an_inner_vertex_within_their_width() -> None:
+    # an L in free space: with every pair around the corner, one pass replaces the corner by a
+    # chord whose ends lie within corner_width of the path's length from it
+    from ntrl_core.planners.shortcut import _random_pass
+
+    rob = free_robot()
+    path = np.array([[-0.4, -0.4], [0.4, -0.4], [0.4, 0.4]])
+    total = path_length(path)
+    for seed in range(5):
+        cfg = ShortcutConfig(corner_fraction=1.0, corner_width=0.1)
+        out = _random_pass(rob, path, cfg, np.random.default_rng(seed))
+        assert len(out) == 4 and path_length(out) < total
+        corner = path[1]
+        assert np.all(np.abs(out[1:3] - corner).sum(axis=1) <= 0.1 * total + 1e-12)
+
+
 def test_time_limit_respected() -> None:
     rob = disc_robot()
     pl = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(march=MarchConfig(max_iters=100_000)))

@@ -33,8 +33,14 @@ class ShortcutConfig:
     #: simplified ones, at 2-4.5 ms per plan (docs/RESULTS.md 2e). 0: the greedy pass only
     random_passes: int = 10
     random_pairs: int = 64
+    #: this share of the pairs straddles a random inner vertex, each end up to corner_width of
+    #: the path's length from it: the corners are where the savings are, so a pass saves more
+    #: and fewer passes are needed. With the stop at 2 % below: indoors 25 % less shortcutting
+    #: time and 0.4 % shorter paths than uniform pairs stopped at 0.5 % (docs/RESULTS.md 2h)
+    corner_fraction: float = 0.75
+    corner_width: float = 0.15
     #: stop the random passes once one saves less than this fraction of the length
-    random_min_gain: float = 0.005
+    random_min_gain: float = 0.02
 
 
 def segments_clear(
@@ -129,14 +135,19 @@ def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
 
 
 def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.random.Generator) -> np.ndarray:
-    """Try random pairs of points along the path (one batched check); apply the valid ones that
-    save the most, as many as do not overlap along the path."""
+    """Try random pairs of points along the path (one batched check), most of them around a
+    corner; apply the valid ones that save the most, as many as do not overlap along the path."""
     seglen = np.linalg.norm(np.diff(path, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seglen)])
     total = cum[-1]
     if len(path) < 3 or total <= 0:
         return path
-    s = np.sort(rng.uniform(0, total, size=(cfg.random_pairs, 2)), axis=1)
+    n_corner = int(round(cfg.corner_fraction * cfg.random_pairs))
+    s = np.sort(rng.uniform(0, total, size=(cfg.random_pairs - n_corner, 2)), axis=1)
+    if n_corner:
+        v = cum[rng.integers(1, len(path) - 1, size=n_corner)]
+        w = cfg.corner_width * total * rng.uniform(size=(n_corner, 2))
+        s = np.concatenate([s, np.stack([np.maximum(v - w[:, 0], 0.0), np.minimum(v + w[:, 1], total)], axis=1)])
 
     def point(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         k = np.clip(np.searchsorted(cum, t, side="right") - 1, 0, len(seglen) - 1)
