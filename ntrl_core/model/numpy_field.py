@@ -129,25 +129,27 @@ class NumpyField:
         return h @ self.out[0] + self.out[1]
 
     def _embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # Value and tangents stacked as one (n, 1 + dof, w) array, row 0 the value: each layer
+        # is one matrix product and a few whole-array ops instead of two products and twice the
+        # ops (on a planner's one or two points the calls, not the arithmetic, are the cost)
+        n, dof = q.shape
         z = q.astype(np.float32, copy=False) @ self.B
         s, c = np.sin(z), np.cos(z)
-        x = np.concatenate([s, c], axis=-1)
-        tx = np.concatenate([c[:, None] * self.B, -s[:, None] * self.B], axis=-1)
-        u, tu = _sine(x @ self.gate_u[0] + self.gate_u[1], tx @ self.gate_u[0])
-        v, tv = _sine(x @ self.gate_v[0] + self.gate_v[1], tx @ self.gate_v[0])
-        d, td = u - v, tu - tv
-        if self.inp is None:
-            h, th = x, tx
-        else:
-            h, th = x @ self.inp[0] + self.inp[1], tx @ self.inp[0]
+        h = np.empty((n, 1 + dof, 2 * z.shape[1]), dtype=np.float32)
+        h[:, 0, : z.shape[1]], h[:, 0, z.shape[1]:] = s, c
+        h[:, 1:, : z.shape[1]] = c[:, None] * self.B
+        h[:, 1:, z.shape[1]:] = -s[:, None] * self.B
+        u = _sine_stacked(h, self.gate_u)
+        v = _sine_stacked(h, self.gate_v)
+        d = u - v
+        if self.inp is not None:
+            h = _linear_stacked(h, self.inp)
         for a, (l1, l2, l3) in zip(self.alpha, self.layers, strict=True):
-            f, tf = _sine(h @ l1[0] + l1[1], th @ l1[0])
-            z, tz = v + f * d, tv + tf * d[:, None] + f[:, None] * td
-            f, tf = _sine(z @ l2[0] + l2[1], tz @ l2[0])
-            z, tz = v + f * d, tv + tf * d[:, None] + f[:, None] * td
-            y, ty = _sine(z @ l3[0] + l3[1], tz @ l3[0])
-            h, th = h + a * (y - h), th + a * (ty - th)
-        return h @ self.out[0] + self.out[1], th @ self.out[0]
+            z = _gated(v, _sine_stacked(h, l1), d)
+            z = _gated(v, _sine_stacked(z, l2), d)
+            h = h + a * (_sine_stacked(z, l3) - h)
+        out = _linear_stacked(h, self.out)
+        return out[:, 0], out[:, 1:]
 
     # --- the metric ------------------------------------------------------------------------
     def time_from_embeddings(self, qs: np.ndarray, qg: np.ndarray, fs: np.ndarray, fg: np.ndarray) -> np.ndarray:
@@ -183,7 +185,7 @@ class NumpyField:
             n = np.sqrt((diff * diff).sum(-1) + self.eps)
             t = self.c * n
             gf = self.c * diff / n[:, None]
-        g = np.einsum("bkf,bf->bk", tf, gf)
+        g = (tf @ gf[:, :, None])[..., 0]
         x = x.astype(np.float32, copy=False)
         if self.prior:
             dq = x - goals
@@ -198,6 +200,24 @@ class NumpyField:
         return t.astype(np.float32, copy=False), g.astype(np.float32, copy=False)
 
 
-def _sine(y: np.ndarray, ty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """sin of pre-activations y (n, w) and its tangent from ty (n, dof, w)."""
-    return np.sin(y), np.cos(y)[:, None] * ty
+def _linear_stacked(h: np.ndarray, layer: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """A linear layer on stacked value and tangents h (n, 1 + dof, w_in): the bias only on the value."""
+    n, k, w = h.shape
+    y = (h.reshape(n * k, w) @ layer[0]).reshape(n, k, -1)
+    y[:, 0] += layer[1]
+    return y
+
+
+def _sine_stacked(h: np.ndarray, layer: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """sin(linear(h)) and its tangents, stacked as h (n, 1 + dof, w)."""
+    y = _linear_stacked(h, layer)
+    y[:, 1:] *= np.cos(y[:, :1])
+    np.sin(y[:, 0], out=y[:, 0])
+    return y
+
+
+def _gated(v: np.ndarray, f: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """v + f d with the product rule for the tangents; v, f, d stacked (n, 1 + dof, w)."""
+    z = v + f * d[:, :1]
+    z[:, 1:] += f[:, :1] * d[:, 1:]
+    return z

@@ -178,12 +178,23 @@ def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig, pairs: tupl
     pairs: (a, b) (K,) positions in x of heads to join to each other in the same call.
     """
     P = len(x)
-    if pairs is not None:
-        x, g = torch.cat([x, x[pairs[0]]]), torch.cat([g, x[pairs[1]]])
-    ok, c = _sampled_segments(robot, x, g, cfg.connect_samples, cfg.connect_margin)
-    if math.isfinite(cfg.connect_radius):
-        ok = ok & ((g - x).norm(dim=-1) <= cfg.connect_radius)
-    return ok[:P], c[:P, 0], None if pairs is None else ok[P:]
+    if getattr(robot, "exact_is_cheap", False) and x.device.type == "cpu":
+        # all in numpy: the torch ops around the certificate cost more than it (docs/RESULTS.md 2h)
+        xn, gn = x.double().numpy(), g.double().numpy()
+        if pairs is not None:
+            xn, gn = np.concatenate([xn, xn[pairs[0].numpy()]]), np.concatenate([gn, xn[pairs[1].numpy()]])
+        okn, cn = segments_certified_np(robot, xn, gn, cfg.connect_margin, cfg.connect_samples)
+        if math.isfinite(cfg.connect_radius):
+            okn &= np.linalg.norm(gn - xn, axis=-1) <= cfg.connect_radius
+        ok, c0 = torch.from_numpy(okn), torch.from_numpy(cn[:P, 0]).to(x.dtype)
+    else:
+        if pairs is not None:
+            x, g = torch.cat([x, x[pairs[0]]]), torch.cat([g, x[pairs[1]]])
+        ok, c = _sampled_segments(robot, x, g, cfg.connect_samples, cfg.connect_margin)
+        if math.isfinite(cfg.connect_radius):
+            ok = ok & ((g - x).norm(dim=-1) <= cfg.connect_radius)
+        c0 = c[:P, 0]
+    return ok[:P], c0, None if pairs is None else ok[P:]
 
 
 def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, samples: int = 9) -> Tensor:
@@ -473,7 +484,7 @@ def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_g
     spots short ones; near the goal the bound shrinks to the distance left (no overshoot).
     """
     if isinstance(free, np.ndarray):
-        r = np.clip(gain * free, min_step, max_step)
+        r = np.minimum(np.maximum(gain * free, min_step), max_step)  # (np.clip: 5x the overhead)
         return r if to_goal is None else np.minimum(r, np.maximum(to_goal, 1e-6))
     r = torch.clamp(gain * free, min=min_step, max=max_step)
     if to_goal is not None:

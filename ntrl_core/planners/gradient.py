@@ -76,7 +76,9 @@ class GradientPlanner:
         dev = cfg.march.device
         with torch.enable_grad():
             _, gr = self.cost.time_and_grad(x)
-        gr = np.nan_to_num(_host(gr))
+        gr = _host(gr)
+        if not np.isfinite(gr).all():  # (np.nan_to_num itself costs 0.03 ms)
+            gr = np.nan_to_num(gr)
         xn, gn_, fr = _host(x), _host(g), _host(free)
         to_goal = np.linalg.norm(gn_ - xn, axis=-1)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
