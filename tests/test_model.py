@@ -266,9 +266,9 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     cost.time_and_grad(torch.zeros(32, 2))  # and answers
     cost.set_goals(torch.zeros(40, 2))
     cost.time_and_grad(torch.zeros(40, 2))  # above it: torch
-    cost.time(torch.zeros(40, 3, 2))  # 120 rollout points <= 4 x 32: the copy
-    cost.time(torch.zeros(40, 4, 2))  # 160: torch
-    assert calls == [32, "grad", 120]
+    cost.time(torch.zeros(40, 1, 2))  # 40 rollout points <= 2 x 32: the copy
+    cost.time(torch.zeros(40, 2, 2))  # 80: torch
+    assert calls == [32, "grad", 40]
     gen = torch.Generator().manual_seed(1)
     g, x = torch.rand(3, 2, generator=gen) - 0.5, torch.rand(3, 2, generator=gen) - 0.5
     xs = torch.rand(3, 5, 2, generator=gen) - 0.5

@@ -171,7 +171,7 @@ class FieldCostToGo:
                  grad_fn=None, numpy_max: int = 32) -> None:
         """embed: a stand-in for model.embed with its signature (e.g. a compiled one).
         grad_fn: a stand-in for ``field_time_and_grad`` with its signature (likewise).
-        numpy_max: CPU calls on up to this many points (rollout ends: 4x as many) go through a
+        numpy_max: CPU calls on up to this many points (rollout ends: 2x as many) go through a
         numpy copy of the model (model/numpy_field.py), where one exists; 0: never."""
         self.model = model.eval()
         self.dof = model.dof
@@ -180,6 +180,10 @@ class FieldCostToGo:
         self.floor = float(floor)
         self.grad_fn = grad_fn or field_time_and_grad
         self.numpy_max = int(numpy_max)
+        #: time() (values only, no tangents) takes the copy up to this many times numpy_max points:
+        #: at 64 points numpy on one BLAS thread and torch on two are level, at 128 torch is 25 %
+        #: faster (MPPI's two heads' 128 rollout ends: 4-10 % less time per plan, docs/RESULTS.md 2h)
+        self.numpy_time_factor = 2
         self._np = None
         if self.numpy_max > 0 and ctx is None and next(model.parameters()).device.type == "cpu":
             from .numpy_field import NumpyField
@@ -217,7 +221,7 @@ class FieldCostToGo:
     @torch.inference_mode()
     def time(self, x: Tensor) -> Tensor:
         p, k, d = x.shape
-        if self._np is not None and p * k <= 4 * self.numpy_max and x.device.type == "cpu":
+        if self._np is not None and p * k <= self.numpy_time_factor * self.numpy_max and x.device.type == "cpu":
             xn = x.reshape(p * k, d).float().numpy()
             gn = np.repeat(self.goals.numpy(), k, axis=0)
             t = self._np.time_from_embeddings(xn, gn, self._np.embed(xn), np.repeat(self.fg.numpy(), k, axis=0))

@@ -331,7 +331,7 @@ def march(
                 cost.set_goals(g)
             x_new = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
             if cfg.stall_window > 0:
-                travel[idx] += (x_new - x).norm(dim=-1)
+                travel.index_add_(0, idx, (x_new - x).norm(dim=-1))  # idx has no repeats
                 if (it + 1) % cfg.stall_window == 0:
                     x_new = _escape_stalls(robot, cost, x, x_new, g, idx, anchor, travel, cfg, gen, lo, hi)
             x = x_new
