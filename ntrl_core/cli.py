@@ -224,9 +224,12 @@ def cmd_fmm_error(args) -> int:
 
     run = _load_run(args)
     goals = default_eval_goals(run.robot, args.goals)
-    e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx)
+    if args.ref_grid is not None and args.ref_grid < args.grid:
+        raise UsageError(f"--ref-grid ({args.ref_grid}) must be at least --grid ({args.grid})")
+    e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx, ref_grid=args.ref_grid)
     print(json.dumps({"mean_abs_error": e["abs_error"] * run.scene.scale, "mean_rel_error": e["rel_error"],
-                      "grid": args.grid, "goals": len(goals), "units": "scene"}))
+                      "grid": args.grid, "ref_grid": args.ref_grid or args.grid, "goals": len(goals),
+                      "units": "scene"}))
     return 0
 
 
@@ -315,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("run")
     e.add_argument("--grid", type=int, default=128)
     e.add_argument("--goals", type=int, default=3)
+    e.add_argument("--ref-grid", type=int, default=None,
+                   help="solve fast marching on this finer grid, compared at the --grid cells")
     e.set_defaults(fn=cmd_fmm_error)
 
     pl = sub.add_parser("plot", help="T contours over the speed field, fast marching beside")

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from .baselines.fmm import fmm_travel_time, grid_centres, grid_points
+from .baselines.fmm import fmm_travel_time, grid_centres, grid_points, interpolate_grid
 from .model.timefield import TimeField
 from .planners.base import Planner, PlanResult
 from .robot import Robot
@@ -29,13 +29,16 @@ def field_on_grid(model: TimeField, robot: Robot, goal: np.ndarray, n: int, ctx=
 
 
 def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarray, n: int,
-              ctx=None) -> dict[str, float]:
+              ctx=None, ref_grid: int | None = None) -> dict[str, float]:
     """Mean absolute and relative error of T against fast marching over the reachable free cells,
     averaged over ``goals`` (G, dof); unit time. rel = mean|T - T_fmm| / mean(T_fmm).
 
     ``abs_error``/``rel_error`` use impassable obstacles (the geodesics a planner needs);
     ``*_same_pde`` let fast marching cross obstacles at the slow speed training sees there,
     which isolates the solver's error from the tunnelling the speed model itself allows.
+    ref_grid: solve fast marching on this finer grid and compare at the n-grid's cells (the same
+    cells); fast marching's own error at n cells is part of the error otherwise (maze_a at 128:
+    T 3 % above the converged solution, docs/RESULTS.md 3h).
     """
     errs: dict[str, list[float]] = {k: [] for k in ("abs_error", "rel_error", "abs_error_same_pde",
                                                      "rel_error_same_pde")}
@@ -44,10 +47,28 @@ def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarr
         for suffix, through in (("", False), ("_same_pde", True)):
             ref = fmm_travel_time(robot, speed, goal, n, through_obstacles=through).T
             ok = np.isfinite(ref)
+            if ref_grid:
+                ref = _resample(fmm_travel_time(robot, speed, goal, ref_grid, through_obstacles=through).T,
+                                robot, ref_grid, n)
+                ok &= np.isfinite(ref)
             err = np.abs(t[ok] - ref[ok])
             errs["abs_error" + suffix].append(float(err.mean()))
             errs["rel_error" + suffix].append(float(err.mean() / max(ref[ok].mean(), 1e-12)))
     return {k: float(np.mean(v)) for k, v in errs.items()}
+
+
+def _resample(fine: np.ndarray, robot: Robot, m: int, n: int) -> np.ndarray:
+    """A travel-time grid of m cells per axis at the centres of an n-cell grid: multilinear over
+    the fine cells that are reached (free and finite), so that a centre beside a wall takes its
+    free neighbours only; NaN where none is."""
+    have = np.isfinite(fine)
+    pts = grid_points(grid_centres(robot, n))
+    axes = grid_centres(robot, m)
+    w = interpolate_grid(have.astype(np.float64), axes, pts)
+    v = interpolate_grid(np.where(have, fine, 0.0), axes, pts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(w > 1e-9, v / w, np.nan)
+    return out.reshape((n,) * len(axes))
 
 
 def default_eval_goals(robot: Robot, count: int = 3, seed: int = 7) -> np.ndarray:

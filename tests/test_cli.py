@@ -124,7 +124,12 @@ def test_eval_writes_results_and_summary(run, capsys):
 def test_fmm_error_and_plot(run, capsys):
     assert main(["fmm-error", str(run / "run"), "--grid", "24", "--goals", "1"]) == 0
     e = json.loads(capsys.readouterr().out)
-    assert e["mean_abs_error"] >= 0 and e["mean_rel_error"] >= 0
+    assert e["mean_abs_error"] >= 0 and e["mean_rel_error"] >= 0 and e["ref_grid"] == 24
+    assert main(["fmm-error", str(run / "run"), "--grid", "24", "--goals", "1", "--ref-grid", "48"]) == 0
+    f = json.loads(capsys.readouterr().out)
+    assert f["ref_grid"] == 48 and f["mean_rel_error"] != e["mean_rel_error"]
+    assert main(["fmm-error", str(run / "run"), "--grid", "24", "--ref-grid", "12"]) == 2
+    assert "--ref-grid (12) must be at least --grid (24)" in capsys.readouterr().err
     fig = run / "fig.png"
     assert main(["plot", str(run / "run"), "--goal", "0.5", "1.0", "--out", str(fig), "--grid", "24"]) == 0
     assert fig.stat().st_size > 10_000

@@ -218,3 +218,25 @@ def test_fmm_through_obstacles_crosses_walls_at_the_slow_speed_and_stays_nan_ins
     assert np.isnan(through[inside]).all() and np.isnan(masked[inside]).all()
     front = np.isfinite(masked)
     assert np.allclose(through[front], masked[front], rtol=0.02)
+
+
+def test_a_finer_reference_resampled_at_the_coarse_cells_is_closer_to_the_truth() -> None:
+    """evaluate._resample: fast marching on a 4x finer grid, read at the coarse cell centres, is
+    nearer the exact distance than fast marching on the coarse grid; centres beside an obstacle
+    take their free fine neighbours only (finite, no NaN leaking in)."""
+    from ntrl_core.evaluate import _resample
+
+    free = PointRobot(Scene(2, [0.0, 0.0], [1.0, 1.0]))
+    goal = np.array([0.1, -0.2])
+    exact = np.linalg.norm(grid_points(grid_centres(free, 32)) - goal, axis=1).reshape(32, 32)
+    coarse = fmm_travel_time(free, constant_speed(free), goal, 32).T
+    fine = _resample(fmm_travel_time(free, constant_speed(free), goal, 128).T, free, 128, 32)
+    assert np.abs(fine - exact).mean() < 0.5 * np.abs(coarse - exact).mean()
+    rob = PointRobot(Scene(2, [0.0, 0.0], [1.0, 1.0], obstacles=[Disc([0.5, 0.5], 0.2)]))
+    sp = constant_speed(rob)
+    c = fmm_travel_time(rob, sp, np.array([-0.4, -0.4]), 32).T
+    f = _resample(fmm_travel_time(rob, sp, np.array([-0.4, -0.4]), 128).T, rob, 128, 32)
+    ok = np.isfinite(c)
+    assert np.isfinite(f[ok]).all()  # every free coarse cell has free fine neighbours
+    assert np.isnan(f[np.isnan(c)]).mean() > 0.9  # deep inside the disc: no free neighbour
+    np.testing.assert_allclose(f[ok], c[ok], rtol=0.05, atol=0.01)  # the same field, finer
