@@ -131,7 +131,7 @@ class NumpyField:
     def _embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # Value and tangents stacked as one (n, 1 + dof, w) array, row 0 the value: each layer
         # is one matrix product and a few whole-array ops instead of two products and twice the
-        # ops (on a planner's one or two points the calls, not the arithmetic, are the cost)
+        # ops: 10 % faster on one point, 28 % on 32, level on two (docs/RESULTS.md 2h)
         n, dof = q.shape
         z = q.astype(np.float32, copy=False) @ self.B
         s, c = np.sin(z), np.cos(z)
