@@ -2,6 +2,8 @@
 
 Planners see only this protocol. ``FieldCostToGo`` (in model/) wraps a trained time field and
 caches the goals' embeddings; ``EuclideanCostToGo`` is the free-space field, for tests.
+Optional methods the planners use where a cost has them: ``keep_goals(keep)``, ``subset(rows)``
+and ``hold()`` (a context manager held for a whole plan, e.g. for thread settings).
 """
 from __future__ import annotations
 
