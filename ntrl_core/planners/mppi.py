@@ -19,7 +19,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, clearance_of, plan_by_march, plan_one, safe_step, segments_certified, step_limit
+from .common import MarchConfig, clearance_np, plan_by_march, plan_one, safe_step, segments_certified_np, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -70,8 +70,9 @@ class MPPIPlanner:
         self.robot = robot
         self.cost = cost
         self.cfg = cfg or MPPIConfig()
-        self.gen = torch.Generator(device=self.cfg.march.device)
-        self.gen.manual_seed(self.cfg.seed)
+        #: the rollouts' noise (host side, as the step's arithmetic)
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self._bounds = (np.asarray(robot.lower, dtype=np.float64), np.asarray(robot.upper, dtype=np.float64))
 
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
         """start, goal: (dof,) unit coordinates."""
@@ -80,9 +81,6 @@ class MPPIPlanner:
     def plan_batch(self, starts: np.ndarray, goals: np.ndarray, time_limit: float | None = None) -> list[PlanResult]:
         """starts, goals: (P, dof). time_limit: seconds for the whole batch (all advance together)."""
         cfg = self.cfg
-        dt, dev = cfg.march.dtype, cfg.march.device
-        self._bounds = (torch.as_tensor(self.robot.lower, dtype=dt, device=dev),
-                        torch.as_tensor(self.robot.upper, dtype=dt, device=dev))
 
         def init(S: np.ndarray, G: np.ndarray) -> tuple[dict[str, Tensor], bool]:
             return {"mean": self._init_mean(S, G)}, cfg.grad_init
@@ -105,42 +103,56 @@ class MPPIPlanner:
         return mean
 
     def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
-        """One MPPI iteration for A active problems. x, g: (A, dof); state["mean"]: (A, H, dof)."""
+        """One MPPI iteration for A active problems. x, g: (A, dof); state["mean"]: (A, H, dof).
+
+        The rollouts' arithmetic runs in numpy on the host (a plan's one or two heads make
+        arrays of a few hundred numbers, where torch's per-op dispatch costs more than the
+        arithmetic, docs/RESULTS.md 2h); the cost-to-go sees tensors.
+        """
         cfg = self.cfg
-        mean = state["mean"]
+        mean = _host(state["mean"])
         A, H, dof = mean.shape
         K = cfg.samples
-        r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, (g - x).norm(dim=-1))  # (A,)
+        xn, gn, fr = _host(x), _host(g), _host(free)
+        r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, np.linalg.norm(gn - xn, axis=-1))  # (A,)
         rr = r[:, None, None, None]
-        eps = torch.randn((A, K, H, dof), generator=self.gen, dtype=x.dtype, device=x.device)
+        eps = self.rng.standard_normal((A, K, H, dof))
         eps[:, 0] = 0.0  # keep the current mean as one candidate
         U = mean[:, None] + cfg.noise * rr * eps
-        n = U.norm(dim=-1, keepdim=True)
-        U = U * torch.clamp(rr / n.clamp_min(1e-12), max=1.0)
-        X = x[:, None, None, :] + U.cumsum(dim=2)  # (A, K, H, dof)
+        n = np.linalg.norm(U, axis=-1, keepdims=True)
+        U *= np.minimum(rr / np.maximum(n, 1e-12), 1.0)
+        X = xn[:, None, None, :] + U.cumsum(axis=2)  # (A, K, H, dof)
         ends = X[:, :, [0, H - 1]].reshape(A, 2 * K, dof)
-        T = self.cost.time(ends).reshape(A, K, 2)
-        T = torch.nan_to_num(T, nan=1e6, posinf=1e6)
+        T = _host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, 2)
+        T = np.nan_to_num(T, nan=1e6, posinf=1e6)
         cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., 1]
         m = cfg.march.margin
-        c = clearance_of(self.robot, X)  # (A, K, H)
-        cost = cost + cfg.barrier_weight * (torch.relu(m - c) / m).sum(dim=-1)
+        c = clearance_np(self.robot, X.reshape(-1, dof), cfg.march.device).reshape(A, K, H)
+        cost += cfg.barrier_weight * (np.maximum(m - c, 0.0) / m).sum(axis=-1)
         lo, hi = self._bounds
-        out = (torch.relu(lo - X) + torch.relu(X - hi)).sum(dim=(-1, -2))
-        cost = cost + cfg.barrier_weight * out / m
-        w = torch.softmax(-(cost - cost.amin(dim=1, keepdim=True)) / cfg.temperature, dim=1)  # (A, K)
-        new_mean = (w[:, :, None, None] * U).sum(dim=1)  # (A, H, dof)
+        out = (np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)).sum(axis=(-1, -2))
+        cost += cfg.barrier_weight * out / m
+        z = -(cost - cost.min(axis=1, keepdims=True)) / cfg.temperature
+        w = np.exp(z - z.max(axis=1, keepdims=True))
+        w /= w.sum(axis=1, keepdims=True)  # softmax over the K rollouts, (A, K)
+        new_mean = np.einsum("ak,akhd->ahd", w, U)  # (A, H, dof)
         u0 = new_mean[:, 0]
         # Keep every applied step certified: a step shorter than free - margin is safe by the
         # Lipschitz bound (no check); a longer one needs the two end balls to cover it or, along
         # a wall, clearance samples all the way.
-        x_new = x + u0
-        step = u0.norm(dim=-1)
-        risky = step > free - m
-        if bool(risky.any()):
-            bad = risky & ~safe_step(self.robot, x_new, step, free, m)
-            if bool(bad.any()):
-                bad = bad & ~segments_certified(self.robot, x, x_new, m)
-            x_new = torch.where(bad[:, None], x, x_new)
-        state["mean"] = torch.cat([new_mean[:, 1:], new_mean[:, -1:]], dim=1)  # receding horizon
-        return x_new
+        x_new = xn + u0
+        step = np.linalg.norm(u0, axis=-1)
+        risky = step > fr - m
+        if risky.any():
+            bad = risky & ~safe_step(self.robot, x_new, step, fr, m)
+            if bad.any():
+                bad &= ~segments_certified_np(self.robot, xn, x_new, m, device=cfg.march.device)[0]
+            x_new = np.where(bad[:, None], xn, x_new)
+        shifted = np.concatenate([new_mean[:, 1:], new_mean[:, -1:]], axis=1)  # receding horizon
+        state["mean"] = torch.from_numpy(shifted).to(device=state["mean"].device, dtype=state["mean"].dtype)
+        return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
+
+
+def _host(t: Tensor) -> np.ndarray:
+    """A tensor as a float64 numpy array on the host."""
+    return t.detach().to("cpu", torch.float64).numpy()
