@@ -161,6 +161,9 @@ class MarchConfig:
     device: str = "cpu"
 
 
+#: clearance_np's limit for the exact numpy clearance (Scene.clearance's numpy limit too)
+_EXACT_MAX = 2048
+
 StepFn = Callable[[Tensor, Tensor, dict[str, Tensor], Tensor], Tensor]
 
 
@@ -205,9 +208,10 @@ def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, sa
 
 
 def clearance_np(robot: Robot, x: np.ndarray, device: str = "cpu") -> np.ndarray:
-    """x: (A, dof) numpy -> (A,) float64 robot clearance: the exact one where it is cheap, else
-    the robot's torch clearance (what the torch planners certify with)."""
-    if getattr(robot, "exact_is_cheap", False):
+    """x: (A, dof) numpy -> (A,) float64 robot clearance: the exact one where it is cheap (up to
+    a few thousand points: beyond, torch's threads are faster), else the robot's torch clearance
+    (what the torch planners certify with)."""
+    if getattr(robot, "exact_is_cheap", False) and len(x) <= _EXACT_MAX:
         return robot.exact_clearance(x)
     with torch.no_grad():
         c = robot.clearance(torch.as_tensor(x, dtype=torch.float32, device=device))
