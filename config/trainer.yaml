@@ -38,7 +38,8 @@ ntrl_trainer:
     kind: c3d
     # RunConfig overrides YAML (sections model, loss, speed, samples, train); '' = the kind's defaults.
     run_config: ''
-    # Epochs per training; 0 = the run config's (500). 200 takes ~3 min on a 2-core CPU, less on a GPU.
+    # Epochs per training; 0 = the run config's (500). 200 take 2.5 min on a 2-core CPU (c3d, measured
+    # 2026-12-16 with `ntrl train config/scenes/c3d_0.yaml --epochs 200`), less on a GPU.
     epochs: 200
     # Seed of sampling and training (equal clouds, equal runs).
     seed: 0
