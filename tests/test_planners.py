@@ -550,3 +550,28 @@ def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
     torch.testing.assert_close(c_f, c_s, rtol=0, atol=1e-6)
     assert 20 < int(ok_f.sum()) < 180  # a mix of clear and blocked segments
     assert ok_f.tolist() == ok_s.tolist()  # (no sample lies within rounding of its threshold)
+
+
+def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -> None:
+    """The numpy steps' clearance: exact float64 numpy up to a few thousand points, the robot's
+    torch clearance beyond (faster there, and exact for these obstacles); the same values, and
+    robots without a cheap exact clearance always take torch."""
+    from ntrl_core.planners.common import _EXACT_MAX, clearance_np
+    from ntrl_core.scene.boxes import Boxes
+
+    class TorchOnly(PointRobot):
+        exact_is_cheap = False
+
+    rng = np.random.default_rng(1)
+    scene = Scene(3, [0, 0, 0], [2, 2, 1], [Boxes(rng.uniform(0.2, 1.8, (8, 3)), rng.uniform(0.1, 0.5, (8, 3)))])
+    rob = PointRobot(scene)
+    x = rng.uniform(rob.lower, rob.upper, (_EXACT_MAX + 500, 3))
+    want = rob.exact_clearance(x)
+    calls = []
+    inner = rob.clearance
+    rob.clearance = lambda q: (calls.append(len(q)), inner(q))[1]
+    np.testing.assert_array_equal(clearance_np(rob, x[:_EXACT_MAX]), want[:_EXACT_MAX])
+    assert calls == []
+    np.testing.assert_allclose(clearance_np(rob, x), want, atol=1e-6)
+    assert calls == [len(x)]
+    np.testing.assert_allclose(clearance_np(TorchOnly(scene), x[:10]), want[:10], atol=1e-6)
