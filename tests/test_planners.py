@@ -25,7 +25,7 @@ from ntrl_core.planners import (
     segments_clear,
     shortcut_path,
 )
-from ntrl_core.planners.common import segments_certified
+from ntrl_core.planners.common import segments_certified_np
 from ntrl_core.robot import PointRobot
 from ntrl_core.scene.base import Scene
 from ntrl_core.validate import path_length, validate_path
@@ -522,16 +522,15 @@ def test_gradient_long_steps_along_a_wall_are_certified_and_fewer() -> None:
     steps = np.linalg.norm(np.diff(out[3.0].path[:-1], axis=0), axis=1)
     assert steps.max() > 0.08  # 3x the clearance of 0.03
     # the certificate itself: across the wall no, along it yes, grazing within the margin no
-    x = torch.tensor([[-0.2, 0.03], [-0.2, 0.03], [-0.2, 0.003]])
-    u = torch.tensor([[0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
-    ok = segments_certified(rob, x, x + 0.09 * u, margin=2e-3)
+    x = np.array([[-0.2, 0.03], [-0.2, 0.03], [-0.2, 0.003]])
+    u = np.array([[0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
+    ok, _ = segments_certified_np(rob, x, x + 0.09 * u, margin=2e-3)
     assert ok.tolist() == [False, True, False]
 
 
 def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
     """Robots whose exact clearance is cheap certify sampled segments in numpy (float64, exact
     geometry); the others through torch. Both give the same verdicts and clearances."""
-    from ntrl_core.planners.common import _sampled_segments
     from ntrl_core.scene.boxes import Boxes
 
     class TorchOnly(PointRobot):
@@ -542,12 +541,12 @@ def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
     fast, slow = PointRobot(scene), TorchOnly(scene)
     assert fast.exact_is_cheap and not slow.exact_is_cheap
     assert not PointRobot(Scene(2, [-1, -1], [1, 1], [Disc([0, 0], 0.3)])).exact_is_cheap
-    x = torch.tensor(rng.uniform(fast.lower, fast.upper, (200, 3)), dtype=torch.float32)
-    y = torch.tensor(rng.uniform(fast.lower, fast.upper, (200, 3)), dtype=torch.float32)
-    ok_f, c_f = _sampled_segments(fast, x, y, 16, 2e-3)
-    ok_s, c_s = _sampled_segments(slow, x, y, 16, 2e-3)
-    assert c_f.dtype == c_s.dtype == torch.float32 and c_f.shape == (200, 16)
-    torch.testing.assert_close(c_f, c_s, rtol=0, atol=1e-6)
+    x = rng.uniform(fast.lower, fast.upper, (200, 3)).astype(np.float32).astype(np.float64)
+    y = rng.uniform(fast.lower, fast.upper, (200, 3)).astype(np.float32).astype(np.float64)
+    ok_f, c_f = segments_certified_np(fast, x, y, 2e-3, 16)
+    ok_s, c_s = segments_certified_np(slow, x, y, 2e-3, 16)
+    assert c_f.dtype == c_s.dtype == np.float64 and c_f.shape == (200, 16)
+    np.testing.assert_allclose(c_f, c_s, rtol=0, atol=1e-6)
     assert 20 < int(ok_f.sum()) < 180  # a mix of clear and blocked segments
     assert ok_f.tolist() == ok_s.tolist()  # (no sample lies within rounding of its threshold)
 
@@ -556,7 +555,8 @@ def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -
     """The numpy steps' clearance: exact float64 numpy up to a few thousand points, the robot's
     torch clearance beyond (faster there, and exact for these obstacles); the same values, and
     robots without a cheap exact clearance always take torch."""
-    from ntrl_core.planners.common import _EXACT_MAX, clearance_np
+    from ntrl_core.planners.common import clearance_np
+    from ntrl_core.scene.base import EXACT_NUMPY_MAX as _EXACT_MAX
     from ntrl_core.scene.boxes import Boxes
 
     class TorchOnly(PointRobot):

@@ -72,7 +72,7 @@ class NumpyField:
             self.metric = "euclidean"
             self.eps = m.eps
         self.c = m.c
-        self._held = 0  # depth of one_blas_thread
+        self._held = False  # inside one_blas_thread
 
     @classmethod
     def of(cls, model: TimeField) -> NumpyField | None:
@@ -89,19 +89,15 @@ class NumpyField:
     def one_blas_thread(self) -> Iterator[None]:
         """BLAS on one thread for the copy's products, re-entrant: a planner holds it for a whole
         plan (FieldCostToGo.hold), since each threadpoolctl switch costs 0.01-0.1 ms."""
-        if self._held:
-            self._held += 1
-            try:
-                yield
-            finally:
-                self._held -= 1
+        if self._held:  # an outer context holds it and will restore the threads
+            yield
             return
         with _blas().limit(limits=1, user_api="blas"):
-            self._held = 1
+            self._held = True
             try:
                 yield
             finally:
-                self._held = 0
+                self._held = False
 
     # --- the network -----------------------------------------------------------------------
     def embed(self, q: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from ..robot import Robot
+from ..scene.base import EXACT_NUMPY_MAX
 from ..validate import path_length, validate_path
 from .base import PlanResult
 from .cost import CostToGo
@@ -161,9 +162,6 @@ class MarchConfig:
     device: str = "cpu"
 
 
-#: clearance_np's limit for the exact numpy clearance (Scene.clearance's numpy limit too)
-_EXACT_MAX = 2048
-
 StepFn = Callable[[Tensor, Tensor, dict[str, Tensor], Tensor], Tensor]
 
 
@@ -181,37 +179,28 @@ def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig, pairs: tupl
     pairs: (a, b) (K,) positions in x of heads to join to each other in the same call.
     """
     P = len(x)
-    if getattr(robot, "exact_is_cheap", False) and x.device.type == "cpu":
-        # all in numpy: the torch ops around the certificate cost more than it (docs/RESULTS.md 2h)
-        xn, gn = x.double().numpy(), g.double().numpy()
-        if pairs is not None:
-            xn, gn = np.concatenate([xn, xn[pairs[0].numpy()]]), np.concatenate([gn, xn[pairs[1].numpy()]])
-        okn, cn = segments_certified_np(robot, xn, gn, cfg.connect_margin, cfg.connect_samples)
-        if math.isfinite(cfg.connect_radius):
-            okn &= np.linalg.norm(gn - xn, axis=-1) <= cfg.connect_radius
-        ok, c0 = torch.from_numpy(okn), torch.from_numpy(cn[:P, 0]).to(x.dtype)
-    else:
-        if pairs is not None:
-            x, g = torch.cat([x, x[pairs[0]]]), torch.cat([g, x[pairs[1]]])
-        ok, c = _sampled_segments(robot, x, g, cfg.connect_samples, cfg.connect_margin)
-        if math.isfinite(cfg.connect_radius):
-            ok = ok & ((g - x).norm(dim=-1) <= cfg.connect_radius)
-        c0 = c[:P, 0]
+    # in numpy on the host: the torch ops around the certificate cost more than it (docs/RESULTS.md 2h)
+    xn, gn = host(x), host(g)
+    if pairs is not None:
+        a, b = pairs[0].cpu().numpy(), pairs[1].cpu().numpy()
+        xn, gn = np.concatenate([xn, xn[a]]), np.concatenate([gn, xn[b]])
+    okn, cn = segments_certified_np(robot, xn, gn, cfg.connect_margin, cfg.connect_samples, cfg.device)
+    if math.isfinite(cfg.connect_radius):
+        okn &= np.linalg.norm(gn - xn, axis=-1) <= cfg.connect_radius
+    ok, c0 = torch.from_numpy(okn).to(x.device), torch.from_numpy(cn[:P, 0]).to(device=x.device, dtype=x.dtype)
     return ok[:P], c0, None if pairs is None else ok[P:]
 
 
-def segments_certified(robot: Robot, x: Tensor, x_new: Tensor, margin: float, samples: int = 9) -> Tensor:
-    """(A,) bool: the segments x -> x_new (A, dof) keep ``margin``, by ``samples`` clearance
-    samples along each, ends included (one call; the certificate of joins_goal). Unlike
-    safe_step this certifies steps along a wall, far longer than the clearance."""
-    return _sampled_segments(robot, x, x_new, samples, margin)[0]
+def host(t: Tensor) -> np.ndarray:
+    """A tensor as a float64 numpy array on the host (the planners' steps compute there)."""
+    return t.detach().to("cpu", torch.float64).numpy()
 
 
 def clearance_np(robot: Robot, x: np.ndarray, device: str = "cpu") -> np.ndarray:
     """x: (A, dof) numpy -> (A,) float64 robot clearance: the exact one where it is cheap (up to
-    a few thousand points: beyond, torch's threads are faster), else the robot's torch clearance
-    (what the torch planners certify with)."""
-    if getattr(robot, "exact_is_cheap", False) and len(x) <= _EXACT_MAX:
+    Scene.clearance's own numpy limit: beyond, torch's threads are faster), else the robot's
+    torch clearance on ``device``."""
+    if getattr(robot, "exact_is_cheap", False) and len(x) <= EXACT_NUMPY_MAX:
         return robot.exact_clearance(x)
     with torch.no_grad():
         c = robot.clearance(torch.as_tensor(x, dtype=torch.float32, device=device))
@@ -220,30 +209,17 @@ def clearance_np(robot: Robot, x: np.ndarray, device: str = "cpu") -> np.ndarray
 
 def segments_certified_np(robot: Robot, x: np.ndarray, y: np.ndarray, margin: float, n: int = 9,
                           device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """segments_certified on numpy arrays x, y: (A, dof) -> (clear (A,) bool, clearance at the
-    n samples (A, n) float64, the first at x)."""
+    """Segments x -> y (A, dof) certified by n clearance samples each, ends included (one
+    call): -> (clear (A,) bool, clearance at the samples (A, n) float64, the first at x). A
+    segment is clear when every sample clears margin plus L times half the sample spacing, which
+    keeps margin along the whole segment; unlike safe_step this certifies steps along a wall,
+    far longer than the clearance."""
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
     s = np.linspace(0.0, 1.0, n)
     pts = x[:, None, :] + s[None, :, None] * (y - x)[:, None, :]
     c = clearance_np(robot, pts.reshape(-1, x.shape[1]), device).reshape(len(x), n)
     need = L * np.linalg.norm(y - x, axis=-1) / (2 * (n - 1)) + margin
     return (c > need[:, None]).all(axis=1), c
-
-
-def _sampled_segments(robot: Robot, x: Tensor, y: Tensor, n: int, margin: float) -> tuple[Tensor, Tensor]:
-    """x, y: (A, dof) -> (clear (A,) bool, clearance at the n samples (A, n), the first at x).
-    A segment is clear when every sample clears margin plus L times half the sample spacing,
-    which keeps margin along the whole segment."""
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    if getattr(robot, "exact_is_cheap", False) and x.device.type == "cpu":
-        # in numpy against the exact geometry: half the time of the torch ops around the same
-        # clearance call on these few points (docs/RESULTS.md 2g)
-        ok, cn = segments_certified_np(robot, x.double().numpy(), y.double().numpy(), margin, n)
-        return torch.from_numpy(ok), torch.from_numpy(cn).to(x.dtype)
-    s = torch.linspace(0.0, 1.0, n, dtype=x.dtype, device=x.device)
-    c = clearance_of(robot, x[:, None, :] + s[None, :, None] * (y - x)[:, None, :])
-    need = L * (y - x).norm(dim=-1) / (2 * (n - 1)) + margin
-    return (c > need[:, None]).all(dim=1), c
 
 
 def march(
@@ -472,28 +448,24 @@ def _meets_partner(idx: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, do
     return ends
 
 
-def safe_step(robot: Robot, x_new: Tensor, step: Tensor, free: Tensor, margin: float) -> Tensor:
+def safe_step(robot: Robot, x_new: np.ndarray, step: np.ndarray, free: np.ndarray, margin: float,
+              device: str = "cpu") -> np.ndarray:
     """(A,) bool: the step of length ``step`` from a point of free radius ``free`` to x_new (A, dof)
-    is certified: x_new keeps the margin and the two free balls together cover the segment.
-    Numpy arrays in give numpy out (clearance_np)."""
+    is certified: x_new keeps the margin and the two free balls together cover the segment."""
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    c = clearance_np(robot, x_new) if isinstance(x_new, np.ndarray) else clearance_of(robot, x_new)
+    c = clearance_np(robot, x_new, device)
     return (c > margin) & (step <= free + c / L)
 
 
-def step_limit(free: Tensor, gain: float, min_step: float, max_step: float, to_goal: Tensor | None = None) -> Tensor:
-    """Free radius (A,) -> per-problem step bound (A,) (numpy in, numpy out).
+def step_limit(free: np.ndarray, gain: float, min_step: float, max_step: float,
+               to_goal: np.ndarray | None = None) -> np.ndarray:
+    """Free radius (A,) -> per-problem step bound (A,).
 
     A step shorter than the free radius cannot collide, so free space takes long steps and tight
     spots short ones; near the goal the bound shrinks to the distance left (no overshoot).
     """
-    if isinstance(free, np.ndarray):
-        r = np.minimum(np.maximum(gain * free, min_step), max_step)  # (np.clip: 5x the overhead)
-        return r if to_goal is None else np.minimum(r, np.maximum(to_goal, 1e-6))
-    r = torch.clamp(gain * free, min=min_step, max=max_step)
-    if to_goal is not None:
-        r = torch.minimum(r, to_goal.clamp_min(1e-6))
-    return r
+    r = np.minimum(np.maximum(gain * free, min_step), max_step)  # (np.clip: 5x the overhead)
+    return r if to_goal is None else np.minimum(r, np.maximum(to_goal, 1e-6))
 
 
 def plan_by_march(

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, plan_by_march, plan_one, safe_step, segments_certified_np, step_limit
+from .common import MarchConfig, host, plan_by_march, plan_one, safe_step, segments_certified_np, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -76,10 +76,10 @@ class GradientPlanner:
         dev = cfg.march.device
         with torch.enable_grad():
             _, gr = self.cost.time_and_grad(x)
-        gr = _host(gr)
+        gr = host(gr)
         if not np.isfinite(gr).all():  # (np.nan_to_num itself costs 0.03 ms)
             gr = np.nan_to_num(gr)
-        xn, gn_, fr = _host(x), _host(g), _host(free)
+        xn, gn_, fr = host(x), host(g), host(free)
         to_goal = np.linalg.norm(gn_ - xn, axis=-1)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
         gnorm = np.linalg.norm(gr, axis=-1)
@@ -100,16 +100,12 @@ class GradientPlanner:
         # Steps shorter than free - margin are safe by the Lipschitz bound and are not checked.
         risky = (r > fr - m) & ~long
         if (risky | stuck).any():
-            bad = stuck | (risky & ~safe_step(self.robot, x_new, r, fr, m))
+            bad = stuck | (risky & ~safe_step(self.robot, x_new, r, fr, m, dev))
             if bad.any():
                 z = self.rng.standard_normal(xn.shape)
                 x_rand = xn + r[:, None] * z / np.maximum(np.linalg.norm(z, axis=-1, keepdims=True), 1e-12)
                 x_new = np.where(bad[:, None], x_rand, x_new)
-                bad = ~safe_step(self.robot, x_new, r, fr, m) & ~long
+                bad = ~safe_step(self.robot, x_new, r, fr, m, dev) & ~long
             x_new = np.where(bad[:, None], xn, x_new)
         return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
 
-
-def _host(t: Tensor) -> np.ndarray:
-    """A tensor as a float64 numpy array on the host."""
-    return t.detach().to("cpu", torch.float64).numpy()

@@ -19,7 +19,16 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, clearance_np, plan_by_march, plan_one, safe_step, segments_certified_np, step_limit
+from .common import (
+    MarchConfig,
+    clearance_np,
+    host,
+    plan_by_march,
+    plan_one,
+    safe_step,
+    segments_certified_np,
+    step_limit,
+)
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -110,10 +119,10 @@ class MPPIPlanner:
         arithmetic, docs/RESULTS.md 2h); the cost-to-go sees tensors.
         """
         cfg = self.cfg
-        mean = _host(state["mean"])
+        mean = host(state["mean"])
         A, H, dof = mean.shape
         K = cfg.samples
-        xn, gn, fr = _host(x), _host(g), _host(free)
+        xn, gn, fr = host(x), host(g), host(free)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, np.linalg.norm(gn - xn, axis=-1))  # (A,)
         rr = r[:, None, None, None]
         eps = self.rng.standard_normal((A, K, H, dof))
@@ -123,7 +132,7 @@ class MPPIPlanner:
         U *= np.minimum(rr / np.maximum(n, 1e-12), 1.0)
         X = xn[:, None, None, :] + U.cumsum(axis=2)  # (A, K, H, dof)
         ends = X[:, :, [0, H - 1]].reshape(A, 2 * K, dof)
-        T = _host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, 2)
+        T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, 2)
         T = np.nan_to_num(T, nan=1e6, posinf=1e6)
         cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., 1]
         m = cfg.march.margin
@@ -144,7 +153,7 @@ class MPPIPlanner:
         step = np.linalg.norm(u0, axis=-1)
         risky = step > fr - m
         if risky.any():
-            bad = risky & ~safe_step(self.robot, x_new, step, fr, m)
+            bad = risky & ~safe_step(self.robot, x_new, step, fr, m, cfg.march.device)
             if bad.any():
                 bad &= ~segments_certified_np(self.robot, xn, x_new, m, device=cfg.march.device)[0]
             x_new = np.where(bad[:, None], xn, x_new)
@@ -152,7 +161,3 @@ class MPPIPlanner:
         state["mean"] = torch.from_numpy(shifted).to(device=state["mean"].device, dtype=state["mean"].dtype)
         return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
 
-
-def _host(t: Tensor) -> np.ndarray:
-    """A tensor as a float64 numpy array on the host."""
-    return t.detach().to("cpu", torch.float64).numpy()

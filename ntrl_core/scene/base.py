@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 #: no-grad CPU clearance queries up to this many points go through exact_clearance (numpy)
-_NUMPY_MAX = 2048
+EXACT_NUMPY_MAX = 2048
 
 
 def query_workers(n: int) -> int:
@@ -141,7 +141,7 @@ class Scene:
 
         Differentiable in u (the obstacle kinds' torch distances); negative in collision.
         """
-        if (len(u) <= _NUMPY_MAX and u.device.type == "cpu" and not (u.requires_grad and torch.is_grad_enabled())
+        if (len(u) <= EXACT_NUMPY_MAX and u.device.type == "cpu" and not (u.requires_grad and torch.is_grad_enabled())
                 and self.torch_exact):
             # the planners' certificates: a few dozen points per call, where each torch op's
             # dispatch costs more than its arithmetic; numpy gives the same exact values 2-4x
