@@ -174,7 +174,19 @@ def cmd_field(args) -> int:
     return 0
 
 
+def _set_threads(args) -> None:
+    """The CLI owns its process, so torch's process-wide thread count is its to set."""
+    if args.threads is None:
+        return
+    if args.threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {args.threads}")
+    import torch
+
+    torch.set_num_threads(args.threads)
+
+
 def cmd_plan(args) -> int:
+    _set_threads(args)
     run = _load_run(args)
     start, goal = _point(run, args.start, "start"), _point(run, args.goal, "goal")
     planner = run.planner(args.planner)
@@ -207,6 +219,7 @@ def read_problems(run: Run, path: str) -> tuple[np.ndarray, np.ndarray]:
 def cmd_eval(args) -> int:
     from .evaluate import summarise
 
+    _set_threads(args)
     run = _load_run(args)
     starts, goals = read_problems(run, args.problems)
     planner = run.planner(args.planner)
@@ -312,6 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--out", required=True)
         q.add_argument("--planner", default="mppi", choices=PLANNERS)
         q.add_argument("--time-limit", type=float, default=None, help="seconds per problem")
+        q.add_argument("--threads", type=int, default=None, help="torch threads (default: one per core); 1 "
+                       "keeps plans fast while other processes load the cores (docs/RESULTS.md 4g)")
         q.set_defaults(fn=fn)
 
     e = sub.add_parser("fmm-error", help="error of T against fast marching")

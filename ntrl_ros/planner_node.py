@@ -4,7 +4,8 @@ Needs a sourced ROS 2 Jazzy workspace with ntrl_msgs built; nothing else in ntrl
 module, so the package stays importable without ROS. Parameters (``ntrl_planner: ros__parameters:``):
 run_dir (required), default_planner, default_planning_time, max_velocity (double[] or one value),
 max_acceleration (0 = constant velocity), frame_id, voxel, change_threshold, use_obstacles,
-obstacle_radius (0 = voxel), compile (torch.compile the field when a run loads), watch_run_s (seconds
+obstacle_radius (0 = voxel), compile (torch.compile the field when a run loads), threads (torch's
+intra-op threads for this process; 0 = torch's default, one per core), watch_run_s (seconds
 between checks whether run_dir, e.g. the trainer's ``latest`` link, points to a new run; 0 = never),
 bag_dir ('' = no bag), bag_split_s (documented in config/planner.yaml).
 Service ``~/plan`` (ntrl_msgs/srv/PlanPath); publishes ``~/plan_events`` (ntrl_msgs/msg/PlanEvent)
@@ -49,12 +50,16 @@ class PlannerNode(Node):
         p = {
             "run_dir": "", "default_planner": "fallback", "default_planning_time": 5.0, "max_velocity": [0.5],
             "max_acceleration": 0.0, "frame_id": "world", "voxel": 0.02, "change_threshold": 0.05,
-            "use_obstacles": True, "obstacle_radius": 0.0, "compile": False,
+            "use_obstacles": True, "obstacle_radius": 0.0, "compile": False, "threads": 1,
             "watch_run_s": 2.0, "bag_dir": "", "bag_split_s": 5.0,
         }
         for k, v in p.items():
             self.declare_parameter(k, v)
         g = {k: self.get_parameter(k).value for k in p}
+        if int(g["threads"]) > 0:  # the node owns its process, so the process-wide setting is its own
+            import torch
+
+            torch.set_num_threads(int(g["threads"]))
         vel = list(g["max_velocity"])
         cfg = PlanServiceConfig(default_planner=g["default_planner"],
                                 default_planning_time=float(g["default_planning_time"]),

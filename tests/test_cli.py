@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from ntrl_core.cli import main
 
@@ -114,8 +115,13 @@ def test_eval_writes_results_and_summary(run, capsys):
     p = run / "P.json"
     p.write_text(json.dumps({"problems": [{"start": [0.5, 0.5], "goal": [3.5, 1.8]},
                                           {"start": [0.3, 1.7], "goal": [3.6, 0.3]}]}))
-    assert main(["eval", str(run / "run"), "--problems", str(p), "--planner", "fallback",
-                 "--out", str(run / "R.json")]) == 0
+    threads = torch.get_num_threads()
+    try:
+        assert main(["eval", str(run / "run"), "--problems", str(p), "--planner", "fallback",
+                     "--out", str(run / "R.json"), "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
     r = json.loads((run / "R.json").read_text())
     assert len(r["results"]) == 2 and r["summary"]["success_rate"] == 1.0
     assert {"success_rate", "median_time_s", "mean_time_s", "mean_length"} <= set(r["summary"])
@@ -136,6 +142,8 @@ def test_fmm_error_and_plot(run, capsys):
 
 
 BAD = [
+    (["plan", "{run}", "--start", "0.5", "0.5", "--goal", "3.5", "0.5", "--threads", "0"],
+     "--threads must be at least 1"),
     (["plan", "{run}", "--start", "0.5", "0.5", "0.5", "--goal", "3.5", "0.5"], "needs 2 numbers"),
     (["plan", "{run}", "--start", "-1", "0.5", "--goal", "3.5", "0.5"], "outside the scene bounds"),
     (["plan", "{run}", "--start", "2.0", "0.5", "--goal", "3.5", "0.5"], "inside an obstacle"),

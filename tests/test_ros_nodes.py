@@ -23,6 +23,7 @@ from typing import Any
 import fake_ros
 import numpy as np
 import pytest
+import torch
 import yaml
 from fake_ros import FakeRos, call, deliver, logs, node_timers, publisher, subscription
 from hypothesis import HealthCheck, given, settings
@@ -74,6 +75,7 @@ def ros() -> Iterator[Ros]:
     originals = {name: importlib.import_module(name) for name in NODE_MODULES}  # imported without ROS
     before = {name: mod.rclpy for name, mod in originals.items()}  # None here
     rclpy_before = sys.modules.get("rclpy")
+    threads_before = torch.get_num_threads()  # planner nodes set their process's threads
     with pytest.MonkeyPatch.context() as mp:
         fake = fake_ros.install(mp)
         fresh = {}
@@ -86,6 +88,7 @@ def ros() -> Iterator[Ros]:
     for name, mod in originals.items():  # the rest of the suite sees what it saw before (no rclpy)
         assert sys.modules[name] is mod and mod.rclpy is before[name]
     assert sys.modules.get("rclpy") is rclpy_before
+    torch.set_num_threads(threads_before)
 
 
 @pytest.fixture(scope="module")
@@ -423,6 +426,14 @@ def test_no_run_dir_answers_no_model(ros: Ros) -> None:
     assert node_timers(node) == []  # nothing to watch
     no_model(ros, node)
     node.destroy_node()
+
+
+def test_threads_parameter_sets_the_process_torch_threads(ros: Ros) -> None:
+    torch.set_num_threads(2)
+    ros.planner(threads=0).destroy_node()  # 0: torch's default stays
+    assert torch.get_num_threads() == 2
+    ros.planner().destroy_node()  # the default: one thread (config/planner.yaml says why)
+    assert torch.get_num_threads() == 1
 
 
 def test_missing_run_dir_answers_no_model_until_the_run_appears(ros: Ros, tmp_path: Path) -> None:
