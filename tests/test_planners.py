@@ -528,6 +528,29 @@ def test_gradient_long_steps_along_a_wall_are_certified_and_fewer() -> None:
     assert ok.tolist() == [False, True, False]
 
 
+def test_mppi_long_steps_along_a_wall_are_certified_and_fewer() -> None:
+    """MPPI's first action stretched along its direction where clearance samples certify it:
+    along a wall, far fewer iterations than the clearance-bound actions alone, and the raw
+    path, unshortcut, still validates densely."""
+    from ntrl_core.scene.boxes import Boxes
+
+    rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[0.0, -0.05]], [[0.9, 0.1]])]))
+    s, g = np.array([-0.4, 0.03]), np.array([0.4, 0.03])
+    march = MarchConfig(connect_radius=0.05, bidirectional=False, stall_window=0)
+    out = {}
+    for gain in (0.0, 4.0):
+        pl = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(long_gain=gain, march=march, shortcut=None))
+        out[gain] = pl.plan(s, g)
+        assert out[gain].success, out[gain].error
+        assert validate_path(rob, out[gain].path).valid
+    assert out[0.0].info["iterations"] >= 1.5 * out[4.0].info["iterations"]
+    for gain, res in out.items():  # steps beyond the sampled actions' bound: only the long ones
+        p = res.path[:-1]
+        bound = MPPIConfig().step_gain * rob.exact_clearance(p[:-1]) / rob.lipschitz
+        beyond = np.linalg.norm(np.diff(p, axis=0), axis=1) > 1.01 * np.minimum(bound, MPPIConfig().max_step)
+        assert beyond.any() == (gain > 0)
+
+
 def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
     """Robots whose exact clearance is cheap certify sampled segments in numpy (float64, exact
     geometry); the others through torch. Both give the same verdicts and clearances."""
@@ -549,6 +572,34 @@ def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
     np.testing.assert_allclose(c_f, c_s, rtol=0, atol=1e-6)
     assert 20 < int(ok_f.sum()) < 180  # a mix of clear and blocked segments
     assert ok_f.tolist() == ok_s.tolist()  # (no sample lies within rounding of its threshold)
+
+
+def test_coarse_first_segment_certificate_is_the_full_one_or_the_coarse_one_and_sound() -> None:
+    """stride > 1 draws every stride-th sample first: its verdict is the n-sample one or, where
+    the coarse samples alone clear their wider bound, theirs; both keep the margin along the
+    whole segment (checked densely), and the drawn samples' clearances are the full ones."""
+    from ntrl_core.scene.boxes import Boxes
+
+    rng = np.random.default_rng(1)
+    scene = Scene(2, [0, 0], [2, 2], [Boxes(rng.uniform(0.2, 1.8, (12, 2)), rng.uniform(0.02, 0.3, (12, 2)))])
+    rob = PointRobot(scene)
+    x = rng.uniform(rob.lower, rob.upper, (400, 2))
+    y = x + rng.normal(0, 0.4, (400, 2))
+    n, k, m = 33, 4, 2e-3
+    ok_full, c_full = segments_certified_np(rob, x, y, m, n)
+    ok_coarse, _ = segments_certified_np(rob, x, y, m, (n - 1) // k + 1)
+    ok, c = segments_certified_np(rob, x, y, m, n, stride=k)
+    assert ok.tolist() == (ok_full | ok_coarse).tolist()
+    assert 40 < int(ok.sum()) < 360  # a mix of clear and blocked segments
+    drawn = ~np.isnan(c)
+    assert drawn[:, ::k].all() and drawn.sum() < 0.6 * c.size  # most segments need the coarse samples only
+    np.testing.assert_allclose(c[drawn], c_full[drawn], rtol=0, atol=1e-6)  # (batches past 2048 go float32)
+    t = np.linspace(0, 1, 2001)
+    dense = rob.exact_clearance((x[ok, None] + t[None, :, None] * (y - x)[ok, None]).reshape(-1, 2))
+    assert dense.min() > m
+    # a stride that does not divide n - 1 falls back to the plain n-sample test
+    plain = segments_certified_np(rob, x, y, m, 32)[0]
+    assert (segments_certified_np(rob, x, y, m, 32, stride=4)[0] == plain).all()
 
 
 def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -> None:

@@ -133,8 +133,11 @@ class MarchConfig:
     #: clearance samples along a join; a join counts when every sample's clearance exceeds
     #: connect_margin plus half the sample spacing (times L), which keeps connect_margin along the
     #: whole segment (a bare half spacing would certify it, but let it graze an obstacle)
-    connect_samples: int = 32
+    connect_samples: int = 33
     connect_margin: float = 2e-3
+    #: every connect_stride-th join sample first; the rest only where those leave the join
+    #: undecided (see segments_certified_np)
+    connect_stride: int = 4
     #: march from both ends (T is symmetric, so the same field serves the reverse problem) and
     #: join the heads when they meet: a local minimum stops a problem only if it traps both ends
     bidirectional: bool = True
@@ -184,7 +187,8 @@ def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig, pairs: tupl
     if pairs is not None:
         a, b = pairs[0].cpu().numpy(), pairs[1].cpu().numpy()
         xn, gn = np.concatenate([xn, xn[a]]), np.concatenate([gn, xn[b]])
-    okn, cn = segments_certified_np(robot, xn, gn, cfg.connect_margin, cfg.connect_samples, cfg.device)
+    okn, cn = segments_certified_np(robot, xn, gn, cfg.connect_margin, cfg.connect_samples, cfg.device,
+                                    cfg.connect_stride)
     if math.isfinite(cfg.connect_radius):
         okn &= np.linalg.norm(gn - xn, axis=-1) <= cfg.connect_radius
     ok, c0 = torch.from_numpy(okn).to(x.device), torch.from_numpy(cn[:P, 0]).to(device=x.device, dtype=x.dtype)
@@ -208,18 +212,45 @@ def clearance_np(robot: Robot, x: np.ndarray, device: str = "cpu") -> np.ndarray
 
 
 def segments_certified_np(robot: Robot, x: np.ndarray, y: np.ndarray, margin: float, n: int = 9,
-                          device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Segments x -> y (A, dof) certified by n clearance samples each, ends included (one
-    call): -> (clear (A,) bool, clearance at the samples (A, n) float64, the first at x). A
-    segment is clear when every sample clears margin plus L times half the sample spacing, which
-    keeps margin along the whole segment; unlike safe_step this certifies steps along a wall,
-    far longer than the clearance."""
+                          device: str = "cpu", stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Segments x -> y (A, dof) certified by n clearance samples each, ends included: -> (clear
+    (A,) bool, clearance at the samples (A, n) float64, the first at x). A segment is clear when
+    every sample clears margin plus L times half the sample spacing, which keeps margin along
+    the whole segment; unlike safe_step this certifies steps along a wall, far longer than the
+    clearance.
+
+    stride > 1 ((n - 1) divisible by it): every stride-th sample first. A segment they decide
+    skips the rest: one of them misses the n-sample bound (blocked), or all clear the bound of
+    their own, wider spacing (that certifies it alone, as soundly). Undrawn samples are NaN.
+    Most of a march's goal joins are decided so (docs/RESULTS.md 2i).
+    """
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
     s = np.linspace(0.0, 1.0, n)
-    pts = x[:, None, :] + s[None, :, None] * (y - x)[:, None, :]
-    c = clearance_np(robot, pts.reshape(-1, x.shape[1]), device).reshape(len(x), n)
-    need = L * np.linalg.norm(y - x, axis=-1) / (2 * (n - 1)) + margin
-    return (c > need[:, None]).all(axis=1), c
+    d = y - x
+    half = L * np.linalg.norm(d, axis=-1) / 2
+    need = half / (n - 1) + margin
+    if stride <= 1 or (n - 1) % stride:
+        c = _clearance_along(robot, x, d, s, device)
+        return (c > need[:, None]).all(axis=1), c
+    sc = s[::stride]
+    cc = _clearance_along(robot, x, d, sc, device)  # (A, n_coarse)
+    ok = (cc > (half / (len(sc) - 1) + margin)[:, None]).all(axis=1)
+    rest = ~ok & (cc > need[:, None]).all(axis=1)  # neither certified nor blocked yet
+    c = np.full((len(x), n), np.nan)
+    c[:, ::stride] = cc
+    if rest.any():
+        fine = np.ones(n, dtype=bool)
+        fine[::stride] = False
+        cf = _clearance_along(robot, x[rest], d[rest], s[fine], device)
+        c[np.ix_(rest, fine)] = cf
+        ok[rest] = (cf > need[rest, None]).all(axis=1)
+    return ok, c
+
+
+def _clearance_along(robot: Robot, x: np.ndarray, d: np.ndarray, s: np.ndarray, device: str) -> np.ndarray:
+    """Clearance at x + s_j d: x, d (A, dof), s (m,) -> (A, m), one call."""
+    pts = x[:, None, :] + s[None, :, None] * d[:, None, :]
+    return clearance_np(robot, pts.reshape(-1, x.shape[1]), device).reshape(len(x), len(s))
 
 
 def march(

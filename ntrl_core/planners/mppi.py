@@ -43,7 +43,9 @@ class MPPIConfig:
     """
 
     samples: int = 32  # K
-    horizon: int = 5  # H
+    #: 3 instead of the demo's 5: with the long steps below, 14-16 % less time indoors and
+    #: 3-5 % less on c3d_4 than either alone would give (docs/RESULTS.md 2i)
+    horizon: int = 3  # H
     #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration;
     #: an applied step longer than the clearance is certified by clearance samples along it.
     #: 1.8 and 0.15 instead of 0.9 and 0.1: c3d_0 7.6 -> 4.2 iterations per problem, paths as
@@ -51,6 +53,14 @@ class MPPIConfig:
     max_step: float = 0.15
     min_step: float = 0.01
     step_gain: float = 1.8
+    #: a first action that uses long_saturation of its bound or more is stretched along its
+    #: direction to clamp(long_gain * clearance, ..., long_max_step) where long_samples
+    #: clearance samples certify it, as the gradient planner's long steps; 0: never. Median
+    #: iterations indoors 10.5 / 8.5 -> 6 / 5 (docs/RESULTS.md 2i)
+    long_gain: float = 4.0
+    long_max_step: float = 0.15
+    long_samples: int = 9
+    long_saturation: float = 0.9
     #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
     noise: float = 1.0
     #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature)
@@ -152,6 +162,16 @@ class MPPIPlanner:
         x_new = xn + u0
         step = np.linalg.norm(u0, axis=-1)
         risky = step > fr - m
+        if cfg.long_gain > 0:
+            to_goal = np.linalg.norm(gn - xn, axis=-1)
+            r_long = np.minimum(np.minimum(cfg.long_gain * fr, cfg.long_max_step), to_goal)
+            try_long = (step >= cfg.long_saturation * r) & (r_long > 1.01 * step)
+            if try_long.any():
+                x_long = xn + (r_long / np.maximum(step, 1e-12))[:, None] * u0
+                long = try_long & segments_certified_np(self.robot, xn, x_long, m, cfg.long_samples,
+                                                        cfg.march.device)[0]
+                x_new = np.where(long[:, None], x_long, x_new)
+                risky &= ~long
         if risky.any():
             bad = risky & ~safe_step(self.robot, x_new, step, fr, m, cfg.march.device)
             if bad.any():
