@@ -503,52 +503,39 @@ def test_fallback_gives_the_primary_only_its_share_of_the_time_limit() -> None:
     assert r.success and r.planner == "backup" and r.info["fallback"]
 
 
-def test_gradient_long_steps_along_a_wall_are_certified_and_fewer() -> None:
-    """Descending along a wall, the clearance bound alone allows 0.027-long steps; the long
-    steps (3x, each certified by clearance samples) get there in far fewer, and the raw path,
-    unshortcut, still validates densely."""
+@pytest.mark.parametrize("kind", ["gradient", "mppi"])
+def test_long_steps_along_a_wall_are_certified_and_fewer(kind: str) -> None:
+    """Along a wall the clearance bound alone makes steps short (0.027 for the gradient planner,
+    1.8x the clearance for MPPI's sampled actions); the long steps (3x / 4x, each certified by
+    clearance samples) get there in far fewer iterations, only they go beyond that bound, and
+    the raw path, unshortcut, still validates densely."""
     from ntrl_core.scene.boxes import Boxes
 
     rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[0.0, -0.05]], [[0.9, 0.1]])]))
     s, g = np.array([-0.4, 0.03]), np.array([0.4, 0.03])
     march = MarchConfig(connect_radius=0.05, bidirectional=False, stall_window=0)
+    Planner, Config, gain, fewer = ((GradientPlanner, GradientConfig, 3.0, 2.5) if kind == "gradient"
+                                    else (MPPIPlanner, MPPIConfig, 4.0, 1.5))
     out = {}
-    for gain in (0.0, 3.0):
-        pl = GradientPlanner(rob, EuclideanCostToGo(2), GradientConfig(long_gain=gain, march=march, shortcut=None))
-        out[gain] = pl.plan(s, g)
-        assert out[gain].success, out[gain].error
-        assert validate_path(rob, out[gain].path).valid
-    assert out[0.0].info["iterations"] >= 2.5 * out[3.0].info["iterations"]
-    steps = np.linalg.norm(np.diff(out[3.0].path[:-1], axis=0), axis=1)
-    assert steps.max() > 0.08  # 3x the clearance of 0.03
-    # the certificate itself: across the wall no, along it yes, grazing within the margin no
+    for k in (0.0, gain):
+        out[k] = Planner(rob, EuclideanCostToGo(2), Config(long_gain=k, march=march, shortcut=None)).plan(s, g)
+        assert out[k].success, out[k].error
+        assert validate_path(rob, out[k].path).valid
+        p = out[k].path[:-1]  # the last segment is the goal join
+        cfg = Config()
+        bound = np.minimum(cfg.step_gain * rob.exact_clearance(p[:-1]) / rob.lipschitz, cfg.max_step)
+        assert (np.linalg.norm(np.diff(p, axis=0), axis=1) > 1.01 * bound).any() == (k > 0)
+    assert out[0.0].info["iterations"] >= fewer * out[gain].info["iterations"]
+
+
+def test_segment_certificate_across_along_and_grazing_a_wall() -> None:
+    from ntrl_core.scene.boxes import Boxes
+
+    rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[0.0, -0.05]], [[0.9, 0.1]])]))
     x = np.array([[-0.2, 0.03], [-0.2, 0.03], [-0.2, 0.003]])
     u = np.array([[0.0, -1.0], [1.0, 0.0], [1.0, 0.0]])
     ok, _ = segments_certified_np(rob, x, x + 0.09 * u, margin=2e-3)
-    assert ok.tolist() == [False, True, False]
-
-
-def test_mppi_long_steps_along_a_wall_are_certified_and_fewer() -> None:
-    """MPPI's first action stretched along its direction where clearance samples certify it:
-    along a wall, far fewer iterations than the clearance-bound actions alone, and the raw
-    path, unshortcut, still validates densely."""
-    from ntrl_core.scene.boxes import Boxes
-
-    rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[0.0, -0.05]], [[0.9, 0.1]])]))
-    s, g = np.array([-0.4, 0.03]), np.array([0.4, 0.03])
-    march = MarchConfig(connect_radius=0.05, bidirectional=False, stall_window=0)
-    out = {}
-    for gain in (0.0, 4.0):
-        pl = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(long_gain=gain, march=march, shortcut=None))
-        out[gain] = pl.plan(s, g)
-        assert out[gain].success, out[gain].error
-        assert validate_path(rob, out[gain].path).valid
-    assert out[0.0].info["iterations"] >= 1.5 * out[4.0].info["iterations"]
-    for gain, res in out.items():  # steps beyond the sampled actions' bound: only the long ones
-        p = res.path[:-1]
-        bound = MPPIConfig().step_gain * rob.exact_clearance(p[:-1]) / rob.lipschitz
-        beyond = np.linalg.norm(np.diff(p, axis=0), axis=1) > 1.01 * np.minimum(bound, MPPIConfig().max_step)
-        assert beyond.any() == (gain > 0)
+    assert ok.tolist() == [False, True, False]  # across no, along yes, within the margin no
 
 
 def test_segment_certificates_agree_on_the_numpy_and_the_torch_path() -> None:
