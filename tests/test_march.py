@@ -144,8 +144,8 @@ def test_a_stalled_head_escapes_a_local_minimum() -> None:
     rob = free_robot()
     s, g = np.array([-0.4, 0.0]), np.array([0.4, 0.0])
     for make in (lambda m: GradientPlanner(rob, WellCost(2), GradientConfig(march=m)),
-                 # short steps: MPPI's rollouts (5 steps) then see no way out of the well either
-                 lambda m: MPPIPlanner(rob, WellCost(2), MPPIConfig(max_step=0.02, march=m))):
+                 # short steps, none stretched: MPPI's rollouts then see no way out of the well either
+                 lambda m: MPPIPlanner(rob, WellCost(2), MPPIConfig(max_step=0.02, long_gain=0.0, march=m))):
         # straight joins only near the goal, one way: the well is in the way
         trapped = make(MarchConfig(max_iters=150, connect_radius=0.05, bidirectional=False, stall_window=0))
         r0 = trapped.plan(s, g)
@@ -170,7 +170,7 @@ def test_a_head_jumps_uphill_out_of_a_minimum_wider_than_the_escape_radius() -> 
     for uphill in (False, True):
         m = MarchConfig(max_iters=400, connect_radius=0.05, bidirectional=False, escape_radius=0.19,
                         escape_uphill=uphill)
-        out[uphill] = MPPIPlanner(rob, WellCost(2), MPPIConfig(max_step=0.02, march=m)).plan(s, g)
+        out[uphill] = MPPIPlanner(rob, WellCost(2), MPPIConfig(max_step=0.02, long_gain=0.0, march=m)).plan(s, g)
     assert not out[False].success
     assert np.linalg.norm(out[False].path[-1] - np.array([-0.2, 0.0])) < 0.05  # still in the well
     assert out[True].success, out[True].error

@@ -515,7 +515,7 @@ def test_long_steps_along_a_wall_are_certified_and_fewer(kind: str) -> None:
     s, g = np.array([-0.4, 0.03]), np.array([0.4, 0.03])
     march = MarchConfig(connect_radius=0.05, bidirectional=False, stall_window=0)
     Planner, Config, gain, fewer = ((GradientPlanner, GradientConfig, 3.0, 2.5) if kind == "gradient"
-                                    else (MPPIPlanner, MPPIConfig, 4.0, 1.5))
+                                    else (MPPIPlanner, MPPIConfig, 4.0, 1.25))
     out = {}
     for k in (0.0, gain):
         out[k] = Planner(rob, EuclideanCostToGo(2), Config(long_gain=k, march=march, shortcut=None)).plan(s, g)

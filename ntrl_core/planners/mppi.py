@@ -63,9 +63,12 @@ class MPPIConfig:
     long_saturation: float = 0.9
     #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
     noise: float = 1.0
-    #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature)
+    #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature).
+    #: w_last 0 instead of the demo's 1: beside w_first 10 the last states' values changed
+    #: nothing but the time (as many iterations; half the field values: 8-20 % faster, paths
+    #: 0.3-0.5 % longer, docs/RESULTS.md 2i). The later states still pay the barrier.
     w_first: float = 10.0
-    w_last: float = 1.0
+    w_last: float = 0.0
     temperature: float = 0.02
     #: barrier_weight * relu(margin - clearance) / margin per rollout state (T is O(1))
     barrier_weight: float = 100.0
@@ -141,10 +144,11 @@ class MPPIPlanner:
         n = np.linalg.norm(U, axis=-1, keepdims=True)
         U *= np.minimum(rr / np.maximum(n, 1e-12), 1.0)
         X = xn[:, None, None, :] + U.cumsum(axis=2)  # (A, K, H, dof)
-        ends = X[:, :, [0, H - 1]].reshape(A, 2 * K, dof)
-        T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, 2)
+        at = [0, H - 1] if cfg.w_last and H > 1 else [0]  # (w_last 0: the last states cost nothing)
+        ends = X[:, :, at].reshape(A, len(at) * K, dof)
+        T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, len(at))
         T = np.nan_to_num(T, nan=1e6, posinf=1e6)
-        cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., 1]
+        cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., -1]
         m = cfg.march.margin
         c = clearance_np(self.robot, X.reshape(-1, dof), cfg.march.device).reshape(A, K, H)
         cost += cfg.barrier_weight * (np.maximum(m - c, 0.0) / m).sum(axis=-1)
