@@ -5,7 +5,8 @@ clamped to a step bound that grows with the clearance of the current state (a st
 the clearance cannot collide); rollouts x_{t+1} = x_t + u_t; cost
 w_first T(x_1, g) + w_last T(x_H, g) + a barrier on rollout states whose clearance is below a
 margin; weights softmax(-cost / temperature); the weighted mean sequence is the new mean, its
-first action is applied and the mean shifts by one (warm start). A problem ends once the
+first action is applied (stretched along its direction where clearance samples certify a
+longer step) and the mean shifts by one (warm start). A problem ends once the
 straight segment to its goal is certified free (always within ``connect_radius``); then the path
 is shortcut and validated.
 """
