@@ -44,8 +44,8 @@ class MPPIConfig:
     """
 
     samples: int = 32  # K
-    #: 3 instead of the demo's 5: with the long steps below, 14-16 % less time indoors and
-    #: 3-5 % less on c3d_4 than either alone would give (docs/RESULTS.md 2i)
+    #: 3 instead of the demo's 5: with the long steps below, 9-16 % less time indoors and 3-5 %
+    #: less on c3d_4 than either change alone (docs/RESULTS.md 2i)
     horizon: int = 3  # H
     #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration;
     #: an applied step longer than the clearance is certified by clearance samples along it.
@@ -56,8 +56,8 @@ class MPPIConfig:
     step_gain: float = 1.8
     #: a first action that uses long_saturation of its bound or more is stretched along its
     #: direction to clamp(long_gain * clearance, ..., long_max_step) where long_samples
-    #: clearance samples certify it, as the gradient planner's long steps; 0: never. Median
-    #: iterations indoors 10.5 / 8.5 -> 6 / 5 (docs/RESULTS.md 2i)
+    #: clearance samples certify it, as the gradient planner's long steps; 0: never. With
+    #: horizon 3, median iterations indoors 10.5 / 8.5 -> 6.5 / 5 (docs/RESULTS.md 2i)
     long_gain: float = 4.0
     long_max_step: float = 0.15
     long_samples: int = 9
