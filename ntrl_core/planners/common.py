@@ -488,6 +488,24 @@ def safe_step(robot: Robot, x_new: np.ndarray, step: np.ndarray, free: np.ndarra
     return (c > margin) & (step <= free + c / L)
 
 
+def long_step(robot: Robot, x: np.ndarray, u: np.ndarray, step: np.ndarray, free: np.ndarray,
+              to_goal: np.ndarray, gain: float, max_step: float, samples: int, margin: float,
+              device: str = "cpu", eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Both planners' long steps: from x (A, dof) along unit directions u (A, dof), a step of
+    min(gain * free, max_step, to_goal) instead of ``step`` (A,) where that is over 1 % longer,
+    the row is ``eligible`` and ``samples`` clearance samples certify it (segments_certified_np).
+    Near obstacles the clearance bound alone makes steps short; along a wall these are far longer.
+    -> (taken (A,) bool, the long steps' ends (A, dof))."""
+    r_long = np.minimum(np.minimum(gain * free, max_step), to_goal)
+    want = r_long > 1.01 * step
+    if eligible is not None:
+        want &= eligible
+    if not want.any():
+        return want, x
+    x_long = x + r_long[:, None] * u
+    return want & segments_certified_np(robot, x, x_long, margin, samples, device)[0], x_long
+
+
 def step_limit(free: np.ndarray, gain: float, min_step: float, max_step: float,
                to_goal: np.ndarray | None = None) -> np.ndarray:
     """Free radius (A,) -> per-problem step bound (A,).

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, host, plan_by_march, plan_one, safe_step, segments_certified_np, step_limit
+from .common import MarchConfig, host, long_step, plan_by_march, plan_one, safe_step, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -89,12 +89,9 @@ class GradientPlanner:
         stuck = gnorm == 0
         long = np.zeros_like(stuck)
         if cfg.long_gain > 0:
-            r_long = np.minimum(np.minimum(cfg.long_gain * fr, cfg.long_max_step), to_goal)
-            try_long = (r_long > 1.01 * r) & ~stuck
-            if try_long.any():
-                x_long = xn + r_long[:, None] * u
-                long = try_long & segments_certified_np(self.robot, xn, x_long, m, cfg.long_samples, dev)[0]
-                x_new = np.where(long[:, None], x_long, x_new)
+            long, x_long = long_step(self.robot, xn, u, r, fr, to_goal, cfg.long_gain, cfg.long_max_step,
+                                     cfg.long_samples, m, dev, eligible=~stuck)
+            x_new = np.where(long[:, None], x_long, x_new)
         # A step into the margin means descent hit an obstacle (typically on a ridge of T, where
         # the gradient points straight at it): take a random step instead to break the symmetry.
         # Steps shorter than free - margin are safe by the Lipschitz bound and are not checked.

@@ -24,6 +24,7 @@ from .common import (
     MarchConfig,
     clearance_np,
     host,
+    long_step,
     plan_by_march,
     plan_one,
     safe_step,
@@ -137,7 +138,8 @@ class MPPIPlanner:
         A, H, dof = mean.shape
         K = cfg.samples
         xn, gn, fr = host(x), host(g), host(free)
-        r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, np.linalg.norm(gn - xn, axis=-1))  # (A,)
+        to_goal = np.linalg.norm(gn - xn, axis=-1)
+        r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)  # (A,)
         rr = r[:, None, None, None]
         eps = self.rng.standard_normal((A, K, H, dof))
         eps[:, 0] = 0.0  # keep the current mean as one candidate
@@ -168,15 +170,11 @@ class MPPIPlanner:
         step = np.linalg.norm(u0, axis=-1)
         risky = step > fr - m
         if cfg.long_gain > 0:
-            to_goal = np.linalg.norm(gn - xn, axis=-1)
-            r_long = np.minimum(np.minimum(cfg.long_gain * fr, cfg.long_max_step), to_goal)
-            try_long = (step >= cfg.long_saturation * r) & (r_long > 1.01 * step)
-            if try_long.any():
-                x_long = xn + (r_long / np.maximum(step, 1e-12))[:, None] * u0
-                long = try_long & segments_certified_np(self.robot, xn, x_long, m, cfg.long_samples,
-                                                        cfg.march.device)[0]
-                x_new = np.where(long[:, None], x_long, x_new)
-                risky &= ~long
+            long, x_long = long_step(self.robot, xn, u0 / np.maximum(step, 1e-12)[:, None], step, fr, to_goal,
+                                     cfg.long_gain, cfg.long_max_step, cfg.long_samples, m, cfg.march.device,
+                                     eligible=step >= cfg.long_saturation * r)
+            x_new = np.where(long[:, None], x_long, x_new)
+            risky &= ~long
         if risky.any():
             bad = risky & ~safe_step(self.robot, x_new, step, fr, m, cfg.march.device)
             if bad.any():
