@@ -32,10 +32,10 @@ ntrl_planner:
     # or a GPU.
     compile: false
     # torch's threads in this process; 0 = torch's default (one per core). A plan's batches are
-    # small, so more threads buy little on a quiet machine (2-core CPU: gradient level, MPPI
-    # 0-25 % faster at 2), and while another process such as the trainer keeps the cores busy
-    # they stall each other at every op: MPPI's median on indoor_0 was 48 ms at 1 thread and
-    # 790 ms at 2 beside a training run (docs/RESULTS.md 4g).
+    # small, so more threads buy nothing on a quiet machine (2-core CPU), and while another
+    # process such as the trainer keeps the cores busy they stall each other at every torch op:
+    # beside a training run the gradient planner's mean on indoor_0 was 32 ms at 1 thread and
+    # 218 ms at 2 (docs/RESULTS.md 4g).
     threads: 1
     # Directory for the node's rosbag2 (MCAP) log of plan events and paths; '' = no bag.
     bag_dir: ''
