@@ -613,3 +613,37 @@ def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -
     np.testing.assert_allclose(clearance_np(rob, x), want, atol=1e-6)
     assert calls == [len(x)]
     np.testing.assert_allclose(clearance_np(TorchOnly(scene), x[:10]), want[:10], atol=1e-6)
+
+
+def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
+    """MPPI's step certificate (one clearance call for the long steps, the end balls and the
+    samples): whatever action comes in, the applied step keeps the margin along its whole length
+    (checked densely); saturated actions along free space get stretched, actions into a wall
+    are held, and short ones pass unchanged."""
+    from ntrl_core.planners.common import step_limit
+    from ntrl_core.scene.boxes import Boxes
+
+    rng = np.random.default_rng(3)
+    scene = Scene(2, [0, 0], [2, 2], [Boxes(rng.uniform(0.2, 1.8, (12, 2)), rng.uniform(0.02, 0.3, (12, 2)))])
+    rob = PointRobot(scene)
+    pl = MPPIPlanner(rob, EuclideanCostToGo(2))
+    cfg, m = pl.cfg, pl.cfg.march.margin
+    x = scene.sample_free(3000, rng, margin=0.003)
+    free = rob.exact_clearance(x) / rob.lipschitz
+    to_goal = rng.uniform(0.0, 0.5, len(x))
+    r = step_limit(free, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
+    d = rng.standard_normal(x.shape)
+    u0 = d / np.linalg.norm(d, axis=1, keepdims=True) * (r * rng.choice([0.3, 0.95, 1.0], len(x)))[:, None]
+    step = np.linalg.norm(u0, axis=1)
+    out = pl._certified(x, x + u0, u0, step, free, to_goal, r)
+    t = np.linspace(0, 1, 401)
+    dense = rob.exact_clearance((x[:, None] + t[None, :, None] * (out - x)[:, None]).reshape(-1, 2))
+    assert dense.reshape(len(x), -1).min() > m - 1e-12
+    moved = np.linalg.norm(out - x, axis=1)
+    held, long = moved == 0, moved > 1.01 * step
+    plain = np.isclose(moved, step, rtol=0, atol=1e-12)
+    assert (held | long | plain).all()
+    assert held.sum() > 30 and long.sum() > 300 and plain.sum() > 300
+    assert (moved[long] <= cfg.long_max_step + 1e-12).all()
+    short = step <= free - m  # inside the free ball: never checked, never changed
+    assert plain[short & (step < cfg.long_saturation * r)].all()

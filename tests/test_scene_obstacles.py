@@ -447,3 +447,16 @@ def test_robot_with_obstacles_adds_points_and_keeps_the_unit_box():
     ct = live.clearance(torch.as_tensor(q)).numpy()
     np.testing.assert_allclose(ct, c1, atol=1e-9)
     assert len(rob.scene.obstacles) == 1  # the original robot is untouched
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 7])
+def test_column_reductions_match_numpys(k):
+    """scene.base's row reductions over a few columns (the clearance's hot path) are numpy's."""
+    from ntrl_core.scene.base import all_columns, min_columns
+
+    a = np.random.default_rng(k).normal(size=(50, k))
+    a_before = a.copy()
+    np.testing.assert_array_equal(min_columns(a), a.min(axis=1))
+    b = a > -0.5
+    np.testing.assert_array_equal(all_columns(b), b.all(axis=1))
+    np.testing.assert_array_equal(a, a_before)  # the inputs stay as they were

@@ -24,7 +24,7 @@ from ..scene.base import EXACT_NUMPY_MAX
 from ..validate import path_length, validate_path
 from .base import PlanResult
 from .cost import CostToGo
-from .shortcut import ShortcutConfig, shortcut_path
+from .shortcut import ShortcutConfig, shortcut_path, unit_fractions
 
 
 def plan_one(planner, start, goal, time_limit: float | None) -> PlanResult:
@@ -225,7 +225,7 @@ def segments_certified_np(robot: Robot, x: np.ndarray, y: np.ndarray, margin: fl
     Most of a march's goal joins are decided so (docs/RESULTS.md 2i).
     """
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    s = np.linspace(0.0, 1.0, n)
+    s = unit_fractions(n)
     d = y - x
     half = L * np.linalg.norm(d, axis=-1) / 2
     need = half / (n - 1) + margin
@@ -496,14 +496,20 @@ def long_step(robot: Robot, x: np.ndarray, u: np.ndarray, step: np.ndarray, free
     the row is ``eligible`` and ``samples`` clearance samples certify it (segments_certified_np).
     Near obstacles the clearance bound alone makes steps short; along a wall these are far longer.
     -> (taken (A,) bool, the long steps' ends (A, dof))."""
+    want, x_long = long_target(x, u, step, free, to_goal, gain, max_step, eligible)
+    if not want.any():
+        return want, x
+    return want & segments_certified_np(robot, x, x_long, margin, samples, device)[0], x_long
+
+
+def long_target(x: np.ndarray, u: np.ndarray, step: np.ndarray, free: np.ndarray, to_goal: np.ndarray,
+                gain: float, max_step: float, eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """long_step's candidates, not yet certified: -> (wanted (A,) bool, their ends (A, dof))."""
     r_long = np.minimum(np.minimum(gain * free, max_step), to_goal)
     want = r_long > 1.01 * step
     if eligible is not None:
         want &= eligible
-    if not want.any():
-        return want, x
-    x_long = x + r_long[:, None] * u
-    return want & segments_certified_np(robot, x, x_long, margin, samples, device)[0], x_long
+    return want, x + r_long[:, None] * u
 
 
 def step_limit(free: np.ndarray, gain: float, min_step: float, max_step: float,

@@ -24,10 +24,9 @@ from .common import (
     MarchConfig,
     clearance_np,
     host,
-    long_step,
+    long_target,
     plan_by_march,
     plan_one,
-    safe_step,
     segments_certified_np,
     step_limit,
 )
@@ -150,7 +149,8 @@ class MPPIPlanner:
         at = [0, H - 1] if cfg.w_last and H > 1 else [0]  # (w_last 0: the last states cost nothing)
         ends = X[:, :, at].reshape(A, len(at) * K, dof)
         T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, len(at))
-        T = np.nan_to_num(T, nan=1e6, posinf=1e6)
+        if not np.isfinite(T).all():  # (nan_to_num itself costs a tenth of a field call)
+            T = np.nan_to_num(T, nan=1e6, posinf=1e6)
         cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., -1]
         m = cfg.march.margin
         c = clearance_np(self.robot, X.reshape(-1, dof), cfg.march.device).reshape(A, K, H)
@@ -163,24 +163,39 @@ class MPPIPlanner:
         w /= w.sum(axis=1, keepdims=True)  # softmax over the K rollouts, (A, K)
         new_mean = np.einsum("ak,akhd->ahd", w, U)  # (A, H, dof)
         u0 = new_mean[:, 0]
-        # Keep every applied step certified: a step shorter than free - margin is safe by the
-        # Lipschitz bound (no check); a longer one needs the two end balls to cover it or, along
-        # a wall, clearance samples all the way.
-        x_new = xn + u0
-        step = np.linalg.norm(u0, axis=-1)
-        risky = step > fr - m
-        if cfg.long_gain > 0:
-            long, x_long = long_step(self.robot, xn, u0 / np.maximum(step, 1e-12)[:, None], step, fr, to_goal,
-                                     cfg.long_gain, cfg.long_max_step, cfg.long_samples, m, cfg.march.device,
-                                     eligible=step >= cfg.long_saturation * r)
-            x_new = np.where(long[:, None], x_long, x_new)
-            risky &= ~long
-        if risky.any():
-            bad = risky & ~safe_step(self.robot, x_new, step, fr, m, cfg.march.device)
-            if bad.any():
-                bad &= ~segments_certified_np(self.robot, xn, x_new, m, device=cfg.march.device)[0]
-            x_new = np.where(bad[:, None], xn, x_new)
+        x_new = self._certified(xn, xn + u0, u0, np.linalg.norm(u0, axis=-1), fr, to_goal, r)
         shifted = np.concatenate([new_mean[:, 1:], new_mean[:, -1:]], axis=1)  # receding horizon
         state["mean"] = torch.from_numpy(shifted).to(device=state["mean"].device, dtype=state["mean"].dtype)
         return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
 
+    def _certified(self, x: np.ndarray, x_new: np.ndarray, u0: np.ndarray, step: np.ndarray, free: np.ndarray,
+                   to_goal: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """The applied step, certified: x, x_new, u0 (A, dof); step, free, to_goal, r (A,) -> (A, dof).
+
+        A step shorter than free - margin is safe by the Lipschitz bound (no check); a longer one
+        needs the two end balls to cover it or, along a wall, long_samples clearance samples all
+        the way. A saturated step is stretched (long_gain) where its samples certify the longer
+        one. Every segment to check goes through one clearance call: the three separate calls
+        this took (long steps, end balls, samples) cost more in overhead than their points.
+        """
+        cfg = self.cfg
+        m = cfg.march.margin
+        risky = step > free - m
+        want, x_long = np.zeros_like(risky), x_new
+        if cfg.long_gain > 0:
+            want, x_long = long_target(x, u0 / np.maximum(step, 1e-12)[:, None], step, free, to_goal,
+                                       cfg.long_gain, cfg.long_max_step, eligible=step >= cfg.long_saturation * r)
+        li, pi = np.nonzero(want)[0], np.nonzero(risky)[0]
+        if len(li) + len(pi) == 0:
+            return x_new
+        ok, c = segments_certified_np(self.robot, x[np.concatenate([li, pi])],
+                                      np.concatenate([x_long[li], x_new[pi]]), m, cfg.long_samples, cfg.march.device)
+        long = np.zeros_like(want)
+        long[li] = ok[: len(li)]
+        out = np.where(long[:, None], x_long, x_new)
+        L = max(float(getattr(self.robot, "lipschitz", 1.0)), 1e-12)
+        end = c[len(li):, -1]  # the plain step's end: its free ball and the start's may cover it
+        ball = (end > m) & (step[pi] <= free[pi] + end / L)
+        bad = pi[~(ok[len(li):] | ball) & ~long[pi]]
+        out[bad] = x[bad]
+        return out

@@ -9,6 +9,7 @@ valid, stays valid (every new segment passed the certified check).
 """
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -43,6 +44,15 @@ class ShortcutConfig:
     random_min_gain: float = 0.02
 
 
+@functools.cache
+def unit_fractions(n: int) -> np.ndarray:
+    """n evenly spaced fractions 0..1, read-only (np.linspace costs 5 us, and every certificate
+    call wants the same few)."""
+    s = np.linspace(0.0, 1.0, n)
+    s.flags.writeable = False
+    return s
+
+
 def segments_clear(
     robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float = 1e-6, max_rounds: int = 300,
     probes: int = 0,
@@ -70,7 +80,7 @@ def segments_clear(
         z = np.zeros(len(idx))
         ok[idx] = _trace(robot, a[idx], b[idx], z, z.copy(), L, min_clearance, max_rounds)
         return ok
-    f = np.linspace(0.0, 1.0, probes + 2)
+    f = unit_fractions(probes + 2)
     idx = np.nonzero(inb)[0]
     pts = a[idx, None] + f[None, :, None] * (b - a)[idx, None]  # (m, probes + 2, dof)
     c = robot.exact_clearance(pts.reshape(-1, a.shape[1])).reshape(len(idx), probes + 2)

@@ -18,6 +18,24 @@ from torch import Tensor
 EXACT_NUMPY_MAX = 2048
 
 
+def min_columns(a: np.ndarray) -> np.ndarray:
+    """(N, k) -> (N,) row minimum of an array with a few columns. numpy's reductions along a short
+    last axis cost several times more than k - 1 whole-column minimums (5 against 1 us for 100
+    points in 3D), and the planners' clearance calls make many small ones."""
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        np.minimum(out, a[:, j], out=out)
+    return out
+
+
+def all_columns(a: np.ndarray) -> np.ndarray:
+    """(N, k) bool -> (N,) row-wise all, as min_columns."""
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        out &= a[:, j]
+    return out
+
+
 def query_workers(n: int) -> int:
     """KD-tree ``workers`` for a query of n points: threads only where they pay. Starting them
     costs about 0.2 ms per call, more than a planner's queries of a few dozen points take
@@ -158,7 +176,7 @@ class Scene:
     def exact_clearance(self, u: np.ndarray) -> np.ndarray:
         """Exact signed clearance in unit coordinates (validation). u: (N, dim) -> (N,) float64."""
         u = np.asarray(u, dtype=np.float64).reshape(-1, self.dim)
-        d = np.minimum(u - self.unit_lower, self.unit_upper - u).min(axis=-1)
+        d = min_columns(np.minimum(u - self.unit_lower, self.unit_upper - u))
         if self.obstacles:
             x = self.from_unit(u)
             for ob in self.obstacles:

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .base import SceneError
+from .base import SceneError, all_columns
 
 #: (points x boxes) elements per chunk of exact_distance
 _CHUNK_ELEMS = 1 << 16
@@ -322,7 +322,7 @@ class _CandidateGrid:
 
     def covers(self, x: np.ndarray) -> np.ndarray:
         """(N,) bool: the points lie in the grid."""
-        return np.all((x >= self.lo) & (x < self.hi), axis=1)
+        return all_columns((x >= self.lo) & (x < self.hi))
 
     def distance(self, x: np.ndarray) -> np.ndarray:
         """Exact signed distance of points inside the grid. x: (N, dim) -> (N,)."""
