@@ -114,7 +114,8 @@ class PlannerNode(Node):
                 self.get_logger().warning(f"cannot compile the field, serving it eager: {e}")
         self.service.set_source(run)
         self._loaded = target
-        self.get_logger().info(f"serving run {target}")
+        warm = self.service.warm_up()  # the first request would pay for the lazy set-up
+        self.get_logger().info(f"serving run {target} (warm-up plan {warm * 1e3:.0f} ms)")
 
     def _log(self, fn) -> None:
         try:

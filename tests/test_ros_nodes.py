@@ -10,6 +10,7 @@ from __future__ import annotations
 import array
 import importlib
 import math
+import re
 import shutil
 import sys
 import threading
@@ -43,6 +44,12 @@ START, GOAL = [-0.8, -0.8, 0.8], [0.8, 0.8, -0.8]  # free, and rrtconnect joins 
 NODE_MODULES = ("ntrl_ros.planner_node", "ntrl_ros.trainer_node")
 CODES = set(ErrorCode.names().values())
 HYPOTHESIS = dict(derandomize=True, database=None, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def serving(message: str) -> str | None:
+    """The run a planner node's "serving run ... (warm-up plan N ms)" log line names, else None."""
+    m = re.fullmatch(r"serving run (.+) \(warm-up plan \d+ ms\)", message)
+    return m.group(1) if m else None
 
 
 @dataclass
@@ -94,7 +101,8 @@ def ros() -> Iterator[Ros]:
 @pytest.fixture(scope="module")
 def planner(ros: Ros) -> Any:
     node = ros.planner(run_dir=str(RUN))
-    assert logs(node, "info") == [f"serving run {RUN}"]
+    assert [serving(m) for m in logs(node, "info")] == [str(RUN)]
+    assert node.service.config.default_planner in node.service._cache  # warmed up: built before any request
     return node
 
 
@@ -447,7 +455,7 @@ def test_missing_run_dir_answers_no_model_until_the_run_appears(ros: Ros, tmp_pa
     no_model(ros, node)
     shutil.copytree(RUN, run_dir)
     watch.fire()
-    assert logs(node, "info")[-1] == f"serving run {run_dir}"
+    assert serving(logs(node, "info")[-1]) == str(run_dir)
     check_success(ros, call(node, "~/plan", ros.request()))
     node.destroy_node()
 
@@ -470,7 +478,7 @@ def test_corrupt_run_is_logged_and_a_good_one_is_picked_up(ros: Ros, tmp_path: P
     tmp.symlink_to(good.name)
     tmp.replace(latest)  # as the trainer re-points latest
     node_timers(node)[0].fire()
-    assert logs(node, "info")[-1] == f"serving run {good}"
+    assert serving(logs(node, "info")[-1]) == str(good)
     check_success(ros, call(node, "~/plan", ros.request()))
     node.destroy_node()
 

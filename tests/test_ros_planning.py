@@ -350,3 +350,30 @@ def test_acceleration_limited_service(run):
     resp = svc.handle(_req())
     assert resp.error_code == ErrorCode.SUCCESS
     check_trajectory(run, resp, START, GOAL, (0.5, 0.5, 0.5))
+
+
+def test_warm_up_plans_once_with_the_default_planner_and_never_raises(run):
+    """The node warms the service up after loading a run, so that the first request does not pay
+    for building the planner: warm_up plans one free pair with the default planner (cached
+    afterwards), and with nothing to warm or a planner that fails it returns 0 without raising."""
+    calls = []
+
+    def records(s, g, t):
+        calls.append((s, g))
+        return PlanResult(True, np.stack([s, g]), 0.0, "fake")
+
+    svc = fake_service(run, records, default_planner="fake")
+    assert svc.warm_up() > 0 and len(calls) == 1
+    s, g = calls[0]
+    assert (run.robot.exact_clearance(np.stack([s, g])) > 1e-3).all() and not np.allclose(s, g)
+    assert "fake" in svc._cache
+    assert svc.warm_up(planner="nonsense") == 0.0 and len(calls) == 1
+
+    def raises(s, g, t):
+        raise RuntimeError("boom")
+
+    assert fake_service(run, raises, default_planner="fake").warm_up() == 0.0
+    assert PlanService(None).warm_up() == 0.0
+    real = PlanService(run, config=PlanServiceConfig(default_planner="mppi"))
+    assert real.warm_up() > 0 and "mppi" in real._cache
+    assert real.handle(_req()).error_code == ErrorCode.SUCCESS
