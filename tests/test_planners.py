@@ -619,7 +619,8 @@ def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
     """MPPI's step certificate (one clearance call for the long steps, the end balls and the
     samples): whatever action comes in, the applied step keeps the margin along its whole length
     (checked densely); saturated actions along free space get stretched, actions into a wall
-    are held, and short ones pass unchanged."""
+    are held (or, given the rollouts, replaced by the cheapest covered rollout step), and short
+    ones pass unchanged."""
     from ntrl_core.planners.common import step_limit
     from ntrl_core.scene.boxes import Boxes
 
@@ -647,3 +648,19 @@ def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
     assert (moved[long] <= cfg.long_max_step + 1e-12).all()
     short = step <= free - m  # inside the free ball: never checked, never changed
     assert plain[short & (step < cfg.long_saturation * r)].all()
+    # with the rollouts given, a held row takes its cheapest rollout step that the end balls cover
+    K = 8
+    d = rng.standard_normal((len(x), K, 2))
+    U1 = d / np.linalg.norm(d, axis=-1, keepdims=True) * (r[:, None] * rng.uniform(0.2, 1.0, (len(x), K)))[..., None]
+    c1 = rob.exact_clearance((x[:, None] + U1).reshape(-1, 2)).reshape(len(x), K)
+    cost = rng.uniform(size=(len(x), K))
+    out2 = pl._certified(x, x + u0, u0, step, free, to_goal, r, (U1, c1, cost))
+    assert (out2[~held] == out[~held]).all()
+    dense = rob.exact_clearance((x[:, None] + t[None, :, None] * (out2 - x)[:, None]).reshape(-1, 2))
+    assert dense.reshape(len(x), -1).min() > m - 1e-12
+    n1 = np.linalg.norm(U1, axis=-1)
+    covered = (c1 > m) & (n1 <= free[:, None] + c1 / rob.lipschitz)
+    rescued = held & covered.any(axis=1)
+    assert rescued.sum() > 10 and (out2[held & ~rescued] == x[held & ~rescued]).all()
+    best = np.where(covered, cost, np.inf).argmin(axis=1)
+    np.testing.assert_array_equal(out2[rescued], (x + U1[np.arange(len(x)), best])[rescued])

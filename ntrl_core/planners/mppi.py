@@ -62,6 +62,11 @@ class MPPIConfig:
     long_max_step: float = 0.15
     long_samples: int = 9
     long_saturation: float = 0.9
+    #: a weighted-mean step that fails its certificate (about a third of them indoors: the mean
+    #: of free rollouts can cut a corner) takes the cheapest rollout's first step whose two end
+    #: balls cover it, instead of standing still: indoors 0.84-0.86x the time, a third fewer
+    #: iterations on average, paths within 0.3 % (docs/RESULTS.md 2j)
+    rollout_fallback: bool = True
     #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
     noise: float = 1.0
     #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature).
@@ -163,14 +168,18 @@ class MPPIPlanner:
         w /= w.sum(axis=1, keepdims=True)  # softmax over the K rollouts, (A, K)
         new_mean = np.einsum("ak,akhd->ahd", w, U)  # (A, H, dof)
         u0 = new_mean[:, 0]
-        x_new = self._certified(xn, xn + u0, u0, np.linalg.norm(u0, axis=-1), fr, to_goal, r)
+        x_new = self._certified(xn, xn + u0, u0, np.linalg.norm(u0, axis=-1), fr, to_goal, r,
+                                (U[:, :, 0], c[:, :, 0], cost))
         shifted = np.concatenate([new_mean[:, 1:], new_mean[:, -1:]], axis=1)  # receding horizon
         state["mean"] = torch.from_numpy(shifted).to(device=state["mean"].device, dtype=state["mean"].dtype)
         return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
 
     def _certified(self, x: np.ndarray, x_new: np.ndarray, u0: np.ndarray, step: np.ndarray, free: np.ndarray,
-                   to_goal: np.ndarray, r: np.ndarray) -> np.ndarray:
+                   to_goal: np.ndarray, r: np.ndarray,
+                   rollouts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """The applied step, certified: x, x_new, u0 (A, dof); step, free, to_goal, r (A,) -> (A, dof).
+        rollouts: the rollouts' first actions (A, K, dof), their ends' clearances (A, K) and
+        costs (A, K), for the fallback of a step that fails its certificate (rollout_fallback).
 
         A step shorter than free - margin is safe by the Lipschitz bound (no check); a longer one
         needs the two end balls to cover it or, along a wall, long_samples clearance samples all
@@ -198,4 +207,13 @@ class MPPIPlanner:
         ball = (end > m) & (step[pi] <= free[pi] + end / L)
         bad = pi[~(ok[len(li):] | ball) & ~long[pi]]
         out[bad] = x[bad]
+        if cfg.rollout_fallback and len(bad) and rollouts is not None:
+            # the cheapest rollout whose first step the two end balls cover (its end's clearance
+            # is known from the rollouts' barrier): progress without another clearance call
+            U1, c1, cost = (a[bad] for a in rollouts)
+            n1 = np.linalg.norm(U1, axis=-1)
+            cb = np.where((c1 > m) & (n1 > 0) & (n1 <= free[bad, None] + c1 / L), cost, np.inf)
+            k = cb.argmin(axis=1)
+            has = np.isfinite(cb[np.arange(len(bad)), k])
+            out[bad[has]] = x[bad[has]] + U1[has, k[has]]
         return out
