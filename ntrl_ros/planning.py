@@ -207,8 +207,9 @@ class PlanService:
         """Plan once between two random free configurations, so that the first request does not
         pay for the lazy set-up (the planner, the field's numpy copy, the clearance's candidate
         grid, torch's first calls): tens of milliseconds on the gantry. planner: None = the
-        default. -> seconds it took; 0.0 when there is nothing to warm (no run, no free pair
-        found, or the plan failed: a warm-up never raises, the first request reports problems)."""
+        default; at most a second of planning. -> seconds it took; 0.0 when there is nothing to
+        warm (no run, no free pair found, or the plan raised: a warm-up never raises, the first
+        request reports problems)."""
         name = planner or self.config.default_planner
         with self._lock:
             if self._make is None or self.robot is None or name not in self.planners:
@@ -221,7 +222,7 @@ class PlanService:
                 q = q[robot.exact_clearance(q) > max(self.config.min_clearance, 1e-3)]
                 if len(q) < 2:
                     return 0.0
-                self._planner(name).plan(q[0], q[1], self.config.default_planning_time)
+                self._planner(name).plan(q[0], q[1], min(self.config.default_planning_time, 1.0))
             except Exception:  # noqa: BLE001 - see the docstring
                 return 0.0
             return time.perf_counter() - t0

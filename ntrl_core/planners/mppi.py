@@ -6,7 +6,8 @@ the clearance cannot collide); rollouts x_{t+1} = x_t + u_t; cost
 w_first T(x_1, g) + w_last T(x_H, g) + a barrier on rollout states whose clearance is below a
 margin; weights softmax(-cost / temperature); the weighted mean sequence is the new mean, its
 first action is applied (stretched along its direction where clearance samples certify a
-longer step) and the mean shifts by one (warm start). A problem ends once the
+longer step; where it fails its certificate, the cheapest rollout step that is certified takes
+its place) and the mean shifts by one (warm start). A problem ends once the
 straight segment to its goal is certified free (always within ``connect_radius``); then the path
 is shortcut and validated.
 """
@@ -64,7 +65,7 @@ class MPPIConfig:
     long_saturation: float = 0.9
     #: a weighted-mean step that fails its certificate (about a third of them indoors: the mean
     #: of free rollouts can cut a corner) takes the cheapest rollout's first step whose two end
-    #: balls cover it, instead of standing still: indoors 0.84-0.86x the time, a third fewer
+    #: balls cover it, instead of standing still: indoors 0.84-0.96x the time, a third fewer
     #: iterations on average, paths within 0.3 % (docs/RESULTS.md 2j)
     rollout_fallback: bool = True
     #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
