@@ -51,17 +51,23 @@ class LossConfig:
     normal_offset: float = 1.001
 
 
-def _laplacian_fd(model: TimeField, qs: Tensor, qg: Tensor, which: int, ctx, h: float = 1e-2) -> Tensor:
-    """Unbiased (Hutchinson) finite-difference Laplacian of T in q_s (which=0) or q_g (which=1):
-    dof * v^T H v along one random unit direction v per sample."""
-    v = torch.randn_like(qs)
-    v = v / v.norm(dim=-1, keepdim=True)
-    q = qs if which == 0 else qg
-    qp, qm = q + h * v, q - h * v
-    moved, fixed = torch.cat([qp, qm, q]), torch.cat([qg if which == 0 else qs] * 3)
-    pairs = (moved, fixed) if which == 0 else (fixed, moved)
-    t = model(*pairs, ctx).reshape(3, -1)
-    return qs.shape[1] * (t[0] + t[1] - 2 * t[2]) / (h * h)
+def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
+                   h: float = 1e-2) -> tuple[Tensor, Tensor]:
+    """Unbiased (Hutchinson) finite-difference Laplacians of T in q_s and in q_g: dof * v^T H v
+    along one random unit direction v per sample and end. fs, fg, t: the batch's embeddings and
+    T, reused: only the four shifted ends are embedded (4B points, where evaluating T at each
+    shifted pair took 12B)."""
+    vs = torch.randn_like(qs)
+    vs = vs / vs.norm(dim=-1, keepdim=True)
+    vg = torch.randn_like(qg)
+    vg = vg / vg.norm(dim=-1, keepdim=True)
+    moved = torch.cat([qs + h * vs, qs - h * vs, qg + h * vg, qg - h * vg])
+    f = model.embed(moved, ctx)
+    sp, sm, gp, gm = moved.split(qs.shape[0])
+    fsp, fsm, fgp, fgm = f.split(qs.shape[0])
+    lap_s = model.time_from_embeddings(sp, qg, fsp, fg) + model.time_from_embeddings(sm, qg, fsm, fg) - 2 * t
+    lap_g = model.time_from_embeddings(qs, gp, fs, fgp) + model.time_from_embeddings(qs, gm, fs, fgm) - 2 * t
+    return qs.shape[1] * lap_s / (h * h), qs.shape[1] * lap_g / (h * h)
 
 
 def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
@@ -101,8 +107,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
 
     if cfg.eikonal:
         if cfg.viscosity > 0:
-            lap_s = _laplacian_fd(model, batch.qs, batch.qg, 0, ctx)
-            lap_g = _laplacian_fd(model, batch.qs, batch.qg, 1, ctx)
+            lap_s, lap_g = _laplacians_fd(model, batch.qs, batch.qg, fs, fg, t, ctx)
             es = (batch.ss * (ngs - cfg.viscosity * lap_s)).clamp_min(1e-8)
             eg = (batch.sg * (ngg - cfg.viscosity * lap_g)).clamp_min(1e-8)
         else:

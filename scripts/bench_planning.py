@@ -81,8 +81,14 @@ def main() -> int:
                     "(Run.compile_inference; compile time reported, not counted in planning times)")
     ap.add_argument("--floor", type=float, default=1.0, help="the learned planners descend max(T, floor * "
                     "|x - goal|) (Run.cost_to_go); 0: the field as learned")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads (default: torch's own; the planner node runs 1)")
     ap.add_argument("--json")
     a = ap.parse_args()
+    if a.threads is not None:
+        if a.threads < 1:
+            ap.error("--threads must be at least 1")
+        torch.set_num_threads(a.threads)
     if a.merge:
         print(table([json.loads(Path(f).read_text()) for f in a.merge]))
         return 0

@@ -337,3 +337,51 @@ def test_the_loss_is_the_same_whichever_way_it_gets_grad_t():
     torch.testing.assert_close(out["tangent"][1], out["autograd"][1], rtol=1e-7, atol=1e-10)
     with pytest.raises(ValueError, match="input_grad"):
         ntrl_loss(m, b, LossConfig(), LO, HI, input_grad="finite")
+
+
+def test_viscosity_laplacians_estimate_the_laplacian_at_each_end():
+    """P-NTFields' viscosity term: the finite-difference Hutchinson estimate dof * v^T H v, one
+    random direction per sample, averages to the Laplacian of T in q_s and in q_g. Checked on a
+    smooth T with a known answer (the learned fields have near-kinks where central differences
+    converge slowly: the L1 metric's |.| is smoothed at the scale of sqrt(eps))."""
+    from ntrl_core.losses import _laplacians_fd
+
+    a = torch.tensor([1.0, 3.0], dtype=torch.float64)
+
+    class Smooth:  # embed = identity; T = (qs - qg)^T diag(a) (qs - qg) + sum(sin(qs))
+        def embed(self, q, ctx=None):
+            return q
+
+        def time_from_embeddings(self, qs, qg, fs, fg):
+            return ((fs - fg) ** 2 * a).sum(-1) + torch.sin(fs).sum(-1)
+
+    m, n = Smooth(), 20000
+    torch.manual_seed(0)
+    qs = torch.tensor([[0.4, -0.7]], dtype=torch.float64).repeat(n, 1)
+    qg = torch.tensor([[-0.3, 0.25]], dtype=torch.float64).repeat(n, 1)
+    t = m.time_from_embeddings(qs, qg, qs, qg)
+    lap_s, lap_g = _laplacians_fd(m, qs, qg, qs, qg, t, None)
+    for est, exact in ((lap_s, float(2 * a.sum() - torch.sin(qs[0]).sum())), (lap_g, float(2 * a.sum()))):
+        assert float(est.std()) > 0.5  # one random direction per sample, not a fixed one
+        assert abs(float(est.mean()) - exact) < 4 * float(est.std()) / n ** 0.5
+
+
+def test_p_ntf_loss_adds_the_viscosity_term_and_trains():
+    """The P-NTF configuration (NTF model, L_E with viscosity): finite loss and weight gradients,
+    and the viscosity changes the loss."""
+    torch.manual_seed(0)
+    m = TimeField(2, ModelConfig(kind="ntf", n_freq=16, width=32, blocks=1, latent=64))
+    g = torch.Generator().manual_seed(0)
+    b = 64
+    batch = Batch(torch.rand(b, 2, generator=g) - 0.5, torch.rand(b, 2, generator=g) - 0.5,
+                  torch.full((b,), 0.5), torch.full((b,), 0.8), torch.zeros(b, 2), torch.zeros(b, 2))
+    lo, hi = -0.5 * torch.ones(2), 0.5 * torch.ones(2)
+    off = dict(td=False, normal=False, causality=False)
+    losses = []
+    for visc in (0.0, 1e-3):
+        torch.manual_seed(1)
+        loss, parts = ntrl_loss(m, batch, LossConfig(**off, viscosity=visc), lo, hi, input_grad="autograd")
+        grads = torch.autograd.grad(loss, list(m.parameters()), allow_unused=True)
+        assert torch.isfinite(loss) and all(torch.isfinite(x).all() for x in grads if x is not None)
+        losses.append(float(loss))
+    assert losses[0] != losses[1]
