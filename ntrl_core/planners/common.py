@@ -484,14 +484,21 @@ def safe_step(robot: Robot, x_new: np.ndarray, step: np.ndarray, free: np.ndarra
     """(A,) bool: the step of length ``step`` from a point of free radius ``free`` to x_new (A, dof)
     is certified: x_new keeps the margin and the two free balls together cover the segment."""
     L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
-    c = clearance_np(robot, x_new, device)
-    return (c > margin) & (step <= free + c / L)
+    return balls_cover(step, free, clearance_np(robot, x_new, device), margin, L)
+
+
+def balls_cover(step: np.ndarray, free: np.ndarray, c_end: np.ndarray, margin: float, L: float) -> np.ndarray:
+    """safe_step's test on a known end clearance c_end (any shape broadcasting with step): the end
+    keeps the margin and the free balls of radius ``free`` at the start and c_end / L at the end
+    together cover a straight step of length ``step``."""
+    return (c_end > margin) & (step <= free + c_end / L)
 
 
 def long_step(robot: Robot, x: np.ndarray, u: np.ndarray, step: np.ndarray, free: np.ndarray,
               to_goal: np.ndarray, gain: float, max_step: float, samples: int, margin: float,
               device: str = "cpu", eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Both planners' long steps: from x (A, dof) along unit directions u (A, dof), a step of
+    """The gradient planner's long steps (MPPI certifies long_target's candidates together with
+    its other segments): from x (A, dof) along unit directions u (A, dof), a step of
     min(gain * free, max_step, to_goal) instead of ``step`` (A,) where that is over 1 % longer,
     the row is ``eligible`` and ``samples`` clearance samples certify it (segments_certified_np).
     Near obstacles the clearance bound alone makes steps short; along a wall these are far longer.

@@ -23,6 +23,7 @@ from ..robot import Robot
 from .base import PlanResult
 from .common import (
     MarchConfig,
+    balls_cover,
     clearance_np,
     host,
     long_target,
@@ -155,7 +156,7 @@ class MPPIPlanner:
         at = [0, H - 1] if cfg.w_last and H > 1 else [0]  # (w_last 0: the last states cost nothing)
         ends = X[:, :, at].reshape(A, len(at) * K, dof)
         T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, len(at))
-        if not np.isfinite(T).all():  # (nan_to_num itself costs a tenth of a field call)
+        if not np.isfinite(T).all():  # (np.nan_to_num itself costs 0.03-0.04 ms)
             T = np.nan_to_num(T, nan=1e6, posinf=1e6)
         cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., -1]
         m = cfg.march.margin
@@ -205,7 +206,7 @@ class MPPIPlanner:
         out = np.where(long[:, None], x_long, x_new)
         L = max(float(getattr(self.robot, "lipschitz", 1.0)), 1e-12)
         end = c[len(li):, -1]  # the plain step's end: its free ball and the start's may cover it
-        ball = (end > m) & (step[pi] <= free[pi] + end / L)
+        ball = balls_cover(step[pi], free[pi], end, m, L)
         bad = pi[~(ok[len(li):] | ball) & ~long[pi]]
         out[bad] = x[bad]
         if cfg.rollout_fallback and len(bad) and rollouts is not None:
@@ -213,7 +214,7 @@ class MPPIPlanner:
             # is known from the rollouts' barrier): progress without another clearance call
             U1, c1, cost = (a[bad] for a in rollouts)
             n1 = np.linalg.norm(U1, axis=-1)
-            cb = np.where((c1 > m) & (n1 > 0) & (n1 <= free[bad, None] + c1 / L), cost, np.inf)
+            cb = np.where(balls_cover(n1, free[bad, None], c1, m, L) & (n1 > 0), cost, np.inf)
             k = cb.argmin(axis=1)
             has = np.isfinite(cb[np.arange(len(bad)), k])
             out[bad[has]] = x[bad[has]] + U1[has, k[has]]
