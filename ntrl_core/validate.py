@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .robot import Robot
+from .robot import Robot, lipschitz_bound
 
 
 @dataclass
@@ -40,7 +40,7 @@ def validate_path(
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
     if np.any(path < lo) or np.any(path > hi):
         return Validation(False, reason="path leaves the joint bounds")
-    L = max(robot.lipschitz, 1e-12)
+    L = lipschitz_bound(robot)
     lowest = float("inf")
     # Walk all segments in lockstep: one batched clearance query per round.
     a, b = path[:-1], path[1:]

@@ -27,6 +27,7 @@ import numpy as np
 import skfmm
 import torch
 
+from ..robot import lipschitz_bound
 from ..speed import SpeedField
 
 
@@ -153,7 +154,7 @@ def fmm_travel_time(
     # all over it, clearance being 1-Lipschitz), which removes most of the point-source error.
     r_min = 0.5 * float(np.linalg.norm(dx)) * 1.001
     c = speed.cfg
-    r_const = (g_clear - c.d_max - c.safety_margin) / max(robot.lipschitz, 1e-12)
+    r_const = (g_clear - c.d_max - c.safety_margin) / lipschitz_bound(robot)
     r = max(r_min, min(seed_cells * float(dx.max()), r_const))
     dist_goal = np.linalg.norm(pts - goal, axis=1).reshape(shape)
     phi = np.ma.MaskedArray(dist_goal - r, mask=blocked & (not through_obstacles))

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..planners.base import PlanResult
 from ..planners.common import check_point
-from ..robot import Robot
+from ..robot import Robot, lipschitz_bound
 from ..validate import path_length, validate_path
 
 try:  # the wheels are optional for the rest of ntrl_core
@@ -55,7 +55,7 @@ def seed_ompl(seed: int) -> bool:
 
 def _segment_free(robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float, max_steps: int = 100_000) -> bool:
     """Exact check of the straight segment a -> b (dof,) by sphere tracing on the clearance."""
-    L = max(robot.lipschitz, 1e-12)
+    L = lipschitz_bound(robot)
     d = b - a
     n = float(np.linalg.norm(d))
     t = 0.0

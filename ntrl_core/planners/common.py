@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..robot import Robot
+from ..robot import Robot, lipschitz_bound
 from ..scene.base import EXACT_NUMPY_MAX
 from ..validate import path_length, validate_path
 from .base import PlanResult
@@ -224,7 +224,7 @@ def segments_certified_np(robot: Robot, x: np.ndarray, y: np.ndarray, margin: fl
     their own, wider spacing (that certifies it alone, as soundly). Undrawn samples are NaN.
     Most of a march's goal joins are decided so (docs/RESULTS.md 2i).
     """
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    L = lipschitz_bound(robot)
     s = unit_fractions(n)
     d = y - x
     half = L * np.linalg.norm(d, axis=-1) / 2
@@ -307,7 +307,7 @@ def march(
         cost.set_goals(g)
     lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
     hi = torch.as_tensor(robot.upper, dtype=dt, device=dev)
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    L = lipschitz_bound(robot)
     # where each problem was when the stall window began and how far it travelled since (by
     # problem id; a reverse problem woken in mid-window starts from its start)
     anchor, travel = X0.clone(), torch.zeros(P, dtype=dt, device=dev)
@@ -483,7 +483,7 @@ def safe_step(robot: Robot, x_new: np.ndarray, step: np.ndarray, free: np.ndarra
               device: str = "cpu") -> np.ndarray:
     """(A,) bool: the step of length ``step`` from a point of free radius ``free`` to x_new (A, dof)
     is certified: x_new keeps the margin and the two free balls together cover the segment."""
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    L = lipschitz_bound(robot)
     return balls_cover(step, free, clearance_np(robot, x_new, device), margin, L)
 
 

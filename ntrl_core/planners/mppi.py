@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..robot import Robot
+from ..robot import Robot, lipschitz_bound
 from .base import PlanResult
 from .common import (
     MarchConfig,
@@ -204,7 +204,7 @@ class MPPIPlanner:
         long = np.zeros_like(want)
         long[li] = ok[: len(li)]
         out = np.where(long[:, None], x_long, x_new)
-        L = max(float(getattr(self.robot, "lipschitz", 1.0)), 1e-12)
+        L = lipschitz_bound(self.robot)
         end = c[len(li):, -1]  # the plain step's end: its free ball and the start's may cover it
         ball = balls_cover(step[pi], free[pi], end, m, L)
         bad = pi[~(ok[len(li):] | ball) & ~long[pi]]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..robot import Robot
+from ..robot import Robot, lipschitz_bound
 from ..validate import path_length
 
 
@@ -72,7 +72,7 @@ def segments_clear(
     ok = np.zeros(M, dtype=bool)
     if M == 0:
         return ok
-    L = max(float(getattr(robot, "lipschitz", 1.0)), 1e-12)
+    L = lipschitz_bound(robot)
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
     inb = np.all((a >= lo) & (a <= hi) & (b >= lo) & (b <= hi), axis=1)  # bounds are a box: convex
     if probes <= 0 or not inb.any():
