@@ -50,10 +50,10 @@ class Robot(Protocol):
     # Optional: ``exact_is_cheap: bool`` (default False): exact_clearance costs no more than
     # clearance on small batches, so the planners' segment certificates call it directly.
 
+
 def lipschitz_bound(robot: Robot) -> float:
     """The robot's clearance Lipschitz bound, kept off zero: certificates divide by it."""
     return max(float(robot.lipschitz), 1e-12)
-
 
 
 class PointRobot:

@@ -2,9 +2,10 @@
 
 The truth here is fast marching on the PDE the network is trained on (|grad T| = 1 / S*, walls
 crossed at their slow speed), on a fine grid, with grad T from the grid. Pairs follow the
-training distribution: anchors drawn as the training starts are (half in the band near the
-obstacles, half uniform; free ones only, since fast marching needs a free source), and for each
-anchor goals along random directions at U(0, sqrt(dof)), as ntrl_core/samples.py draws them. By
+training distribution: anchors drawn as the training starts are (as many from the band near
+the obstacles as uniform, then those inside obstacles dropped: fast marching needs a free
+source), and for each anchor goals along random directions at U(0, sqrt(dof)), as
+ntrl_core/samples.py draws them. By
 T's symmetry one fast-marching solve per anchor gives T and grad T at every goal end; the loss
 terms of ntrl_core/losses.py (the run's weights, causality weight included) are evaluated at
 the goal ends and doubled, as the half of the pairs that swap ends makes both ends alike. The
