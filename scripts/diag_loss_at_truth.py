@@ -32,15 +32,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from ntrl_core.baselines.fmm import grid_centres, grid_points, interpolate_grid  # noqa: E402
+from ntrl_core.losses import _step_cost  # noqa: E402
 from ntrl_core.run import Run  # noqa: E402
 from ntrl_core.samples import _goals, _near_band, _uniform  # noqa: E402
 
 REGIONS = ("inside", "band", "open")
 
 
-def solve_same_pde(S: np.ndarray, pts: np.ndarray, axes, source: np.ndarray, s_source: float) -> np.ndarray:
-    """Fast marching from ``source`` on speed grid S, obstacles crossed, values kept inside them."""
-    dx = np.array([(a[-1] - a[0]) / (len(a) - 1) for a in axes])
+def solve_same_pde(S: np.ndarray, pts: np.ndarray, dx: np.ndarray, source: np.ndarray, s_source: float
+                   ) -> np.ndarray:
+    """Fast marching from ``source`` on speed grid S (cell size dx), obstacles crossed, values kept
+    inside them."""
     dist = np.linalg.norm(pts - source, axis=1).reshape(S.shape)
     r = 1.5 * dx.max()
     T = np.asarray(skfmm.travel_time(dist - r, S, dx=dx, order=2)) + r / s_source
@@ -50,19 +52,14 @@ def solve_same_pde(S: np.ndarray, pts: np.ndarray, axes, source: np.ndarray, s_s
 
 def loss_terms(run: Run, g: np.ndarray, t: np.ndarray, grad: np.ndarray, field, s: np.ndarray,
                n: np.ndarray) -> dict[str, np.ndarray]:
-    """Weighted per-pair terms at the goal end g (M, dof): T (M,), grad_g T (M, dof), field(x) -> T."""
+    """Weighted per-pair terms at the goal end g (M, dof): T (M,), grad_g T (M, dof), field(x) -> T.
+    The formulas of ntrl_loss, in numpy on given gradients; the TD step's cost is losses.py's own."""
     lc, speed = run.config.loss, run.speed
     ng = np.linalg.norm(grad, axis=1)
     le = (np.sqrt(s * ng + 1e-12) - 1) ** 2
     h = lc.td_step
     g1 = np.clip(g - h * grad / np.maximum(ng, 1e-8)[:, None], run.robot.lower, run.robot.upper)
-    if lc.td_cost == "path":
-        f = np.linspace(0.0, 1.0, lc.td_points)
-        along = g[None] + f[:, None, None] * (g1 - g)[None]
-        inv = 1.0 / speed(torch.from_numpy(along.reshape(-1, g.shape[1]))).numpy().reshape(len(f), -1)
-        cost = h * (0.5 * inv[0] + inv[1:-1].sum(0) + 0.5 * inv[-1]) / (len(f) - 1)
-    else:
-        cost = h / s
+    cost = _step_cost(torch.from_numpy(g), torch.from_numpy(g1), torch.from_numpy(s), h, lc, speed).numpy()
     ltd = (t > cost) * (t - cost - field(g1)) ** 2
     ln = (lc.normal_offset - s) * ((s[:, None] * grad + n) ** 2).sum(1)
     w = np.exp(-lc.lambda_c * t) if lc.causality else np.ones_like(t)
@@ -88,6 +85,7 @@ def main() -> int:
         return 2
     t0 = time.perf_counter()
     axes = grid_centres(robot, args.grid)
+    dx = np.array([(a[-1] - a[0]) / (len(a) - 1) for a in axes])
     pts = grid_points(axes)
     clear = robot.exact_clearance(pts)
     S = speed.from_distance(torch.from_numpy(clear)).numpy().astype(np.float64).reshape((args.grid,) * 2)
@@ -102,8 +100,8 @@ def main() -> int:
     t_sum, t_n = {"truth": 0.0, "model": 0.0}, {"truth": 0, "model": 0}
     for a in anchors:
         s_a = float(speed(torch.from_numpy(a[None]))[0])
-        T = solve_same_pde(S, pts, axes, a, s_a)
-        gx, gy = np.gradient(T, *[(ax[-1] - ax[0]) / (len(ax) - 1) for ax in axes])
+        T = solve_same_pde(S, pts, dx, a, s_a)
+        gx, gy = np.gradient(T, *dx)
         g = _goals(rng, np.repeat(a[None], args.goals, 0), robot.lower, robot.upper, float(np.sqrt(robot.dof)))
         g = g[np.linalg.norm(g - a, axis=1) > 0.01]
         s, n = (x.numpy().astype(np.float64) for x in speed.speed_and_normal(torch.from_numpy(g)))
