@@ -53,6 +53,10 @@ class TrainConfig:
     target_rel_error: float | None = None
     #: stop after this many seconds of training (None = run all epochs)
     time_budget_s: float | None = None
+    #: pairs per scene held out of training (the last ones of its samples); their loss is logged
+    #: as val_loss every eval_every epochs. A loss that falls on the training pairs while it
+    #: rises here means the field fits its samples, not the PDE between them
+    val_pairs: int = 0
 
 
 @dataclass
@@ -105,6 +109,9 @@ class RunConfig:
                               "cannot trace autograd's double backward")
         if not isinstance(self.loss.td_points, int) or self.loss.td_points < 2:
             raise ConfigError(f"loss.td_points must be an integer of at least 2; got {self.loss.td_points!r}")
+        vp = self.train.val_pairs
+        if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
+            raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")
 
     @classmethod
     def from_yaml(cls, path: str | Path, base: RunConfig | None = None) -> RunConfig:

@@ -25,8 +25,9 @@ def _slice(arr: np.ndarray, axes, goal: np.ndarray) -> tuple[np.ndarray, tuple]:
 
 
 def plot_field(run, goal: np.ndarray, out: str | Path, grid: int = 200, levels: int = 30,
-               paths: Sequence[np.ndarray] = ()) -> None:
-    """Two panels: learned T(., goal) and fast marching, contours over S*; scene units."""
+               paths: Sequence[np.ndarray] = (), error_panel: bool = True) -> None:
+    """Learned T(., goal) and fast marching, contours over S*, and (error_panel) their
+    difference, where a wall the field leaks through shows as a region too low; scene units."""
     robot, scene = run.robot, run.scene
     n = grid if scene.dim == 2 else min(grid, 96)
     axes = grid_centres(robot, n)
@@ -38,23 +39,33 @@ def plot_field(run, goal: np.ndarray, out: str | Path, grid: int = 200, levels: 
     t_fmm = np.where(np.isfinite(t_fmm), t_fmm, np.nan)
     vmax = np.nanpercentile(t_fmm, 99)
     lv = np.linspace(0, vmax, levels)
-    fig, axs = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
+    fig, axs = plt.subplots(1, 3 if error_panel else 2, figsize=(16.5 if error_panel else 11, 5.2),
+                            constrained_layout=True)
+    s2, (ax0, ax1) = _slice(speed, axes, goal)
+    # unit -> scene units, axis by axis
+    x0, x1 = ax0 * scene.scale + scene.center[0], ax1 * scene.scale + scene.center[1]
+    g = scene.from_unit(goal)
     for ax, t, title in ((axs[0], t_model, "NTRL (learned)"), (axs[1], t_fmm, "fast marching")):
-        s2, (ax0, ax1) = _slice(speed, axes, goal)
         t2, _ = _slice(t, axes, goal)
-        # unit -> scene units, axis by axis
-        x0, x1 = ax0 * scene.scale + scene.center[0], ax1 * scene.scale + scene.center[1]
         im = ax.pcolormesh(x0, x1, s2.T, cmap="viridis", vmin=0, vmax=1, shading="auto")
         ax.contour(x0, x1, t2.T, levels=lv, colors="k", linewidths=0.6)
-        g = scene.from_unit(goal)
         ax.plot(g[0], g[1], "r*", ms=12)
         for p in paths:
             ps = scene.from_unit(np.asarray(p))
             ax.plot(ps[:, 0], ps[:, 1], "-", color="orange", lw=1.5)
         ax.set_aspect("equal")
         ax.set_title(title)
-    fig.colorbar(im, ax=axs, shrink=0.8, label="speed S*")
+    fig.colorbar(im, ax=axs[:2], shrink=0.8, label="speed S*")
     ok = np.isfinite(t_model) & np.isfinite(t_fmm)
+    if error_panel:
+        ax = axs[2]
+        d2, _ = _slice(t_model - t_fmm, axes, goal)
+        lim = float(np.nanpercentile(np.abs(d2), 99)) if np.isfinite(d2).any() else 1.0
+        em = ax.pcolormesh(x0, x1, d2.T, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="auto")
+        ax.plot(g[0], g[1], "k*", ms=12)
+        ax.set_aspect("equal")
+        ax.set_title("learned - fast marching (blue: too low)")
+        fig.colorbar(em, ax=ax, shrink=0.8, label="T error (scene units)")
     if ok.any():
         mae = float(np.abs(t_model[ok] - t_fmm[ok]).mean())
         fig.suptitle(f"{scene.name}: T contours; mean |T - T_fmm| = {mae:.3g} ({mae / np.nanmean(t_fmm[ok]):.2%})")

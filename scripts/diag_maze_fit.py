@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from ntrl_core.baselines.fmm import fmm_travel_time, grid_centres, grid_points  # noqa: E402
 from ntrl_core.config import RunConfig, defaults_for_kind  # noqa: E402
 from ntrl_core.evaluate import default_eval_goals, fmm_error  # noqa: E402
+from ntrl_core.losses import Batch, ntrl_loss  # noqa: E402
 from ntrl_core.model.timefield import TimeField  # noqa: E402
 from ntrl_core.robot import PointRobot  # noqa: E402
 from ntrl_core.samples import make_samples  # noqa: E402
@@ -32,16 +33,18 @@ from ntrl_core.speed import SpeedField  # noqa: E402
 from ntrl_core.train import cosine_scale, train  # noqa: E402
 
 
-def fmm_pairs(robot: PointRobot, speed: SpeedField, n_goals: int, grid: int, seed: int
+def fmm_pairs(robot: PointRobot, speed: SpeedField, n_goals: int, grid: int, seed: int, same_pde: bool = False
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """-> (x (P, dof), g (P, dof), T_fmm (P,)) over the reachable cells of n_goals free goals."""
+    """-> (x (P, dof), g (P, dof), T_fmm (P,)) over the reachable cells of n_goals free goals.
+    same_pde: fast marching on the PDE training sees (obstacles crossed at their slow speed), so
+    the cells inside obstacles are fitted too."""
     rng = np.random.default_rng(seed)
     pts = grid_points(grid_centres(robot, grid))
     free = pts[robot.exact_clearance(pts) > 0.005]
     goals = free[rng.choice(len(free), min(n_goals, len(free)), replace=False)]
     xs, gs, ts = [], [], []
     for g in goals:
-        t = fmm_travel_time(robot, speed, g, grid).T.reshape(-1)  # axis 0 = x, as grid_points
+        t = fmm_travel_time(robot, speed, g, grid, through_obstacles=same_pde).T.reshape(-1)  # axis 0 = x
         ok = np.isfinite(t)
         xs.append(pts[ok])
         gs.append(np.broadcast_to(g, (int(ok.sum()), len(g))))
@@ -59,6 +62,11 @@ def main() -> int:
     ap.add_argument("--eval-every", type=int, default=250, help="steps; NTRL epochs are logged every 20")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--same-pde", action="store_true", help="fit fast marching on the trained PDE, walls "
+                    "included (can the network hold the steep field inside thin walls?)")
+    ap.add_argument("--loss-pairs", type=int, default=0, help="also log the NTRL loss of the fitted field "
+                    "on this many pairs drawn as training draws them")
+    ap.add_argument("--config", help="a run config overlaid on the scene kind's defaults (e.g. the model's)")
     ap.add_argument("--json")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -66,10 +74,27 @@ def main() -> int:
     scene = load_scene(a.scene)
     robot = PointRobot(scene)
     cfg = defaults_for_kind(scene.kind, robot.dof)
+    if a.config:
+        cfg = RunConfig.from_yaml(a.config, cfg)
     cfg.train.threads, cfg.train.seed, cfg.model.seed = a.threads, a.seed, a.seed
     speed = SpeedField(robot, cfg.speed, scene.kind)
     goals = default_eval_goals(robot)  # the benchmarks' goals, not among the fitted ones
-    x, g, t_ref = fmm_pairs(robot, speed, a.goals, a.grid, a.seed)
+    x, g, t_ref = fmm_pairs(robot, speed, a.goals, a.grid, a.seed, a.same_pde)
+    loss_of = None
+    if a.loss_pairs:
+        held = make_samples(robot, speed, cfg.samples)
+        held = Batch(*(v[-a.loss_pairs:] for v in (held.qs, held.qg, held.ss, held.sg, held.ns, held.ng)))
+        lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in (robot.lower, robot.upper))
+
+        def loss_of(m: TimeField) -> dict[str, float]:
+            """The loss and its terms' unweighted means (as the training log has them)."""
+            sums: dict[str, float] = {}
+            for i in range(0, a.loss_pairs, 2000):
+                b = Batch(*(v[i:i + 2000] for v in (held.qs, held.qg, held.ss, held.sg, held.ns, held.ng)))
+                loss, parts = ntrl_loss(m, b, cfg.loss, lo, hi, speed=speed, input_grad="autograd")
+                for k, v in {"ntrl_loss": loss, **parts}.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach()) * len(b.qs)
+            return {k: v / a.loss_pairs for k, v in sums.items()}
     model = TimeField(robot.dof, cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     tc = cfg.train
@@ -86,9 +111,12 @@ def main() -> int:
         if step % a.eval_every == 0 or step == a.steps:
             model.eval()
             err = fmm_error(model, robot, speed, goals, a.grid)
+            if loss_of is not None:
+                err.update(loss_of(model))
             model.train()
             log.append({"phase": "fit", "step": step, "time_s": round(time.perf_counter() - t0, 1), **err})
-            print(f"fit  step {step:5d}  {log[-1]['time_s']:6.0f} s  rel {err['rel_error']:.2%}", flush=True)
+            print(f"fit  step {step:5d}  {log[-1]['time_s']:6.0f} s  rel {err['rel_error']:.2%}  same PDE "
+                  f"{err['rel_error_same_pde']:.2%}  NTRL loss {err.get('ntrl_loss', float('nan')):.3g}", flush=True)
     if a.then_ntrl:
         ntrl = RunConfig.from_dict({"train": {"epochs": a.then_ntrl, "eval_every": 20}}, cfg)
         samples = make_samples(robot, speed, ntrl.samples)

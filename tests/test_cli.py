@@ -139,6 +139,10 @@ def test_fmm_error_and_plot(run, capsys):
     fig = run / "fig.png"
     assert main(["plot", str(run / "run"), "--goal", "0.5", "1.0", "--out", str(fig), "--grid", "24"]) == 0
     assert fig.stat().st_size > 10_000
+    import matplotlib.image
+
+    h, w = matplotlib.image.imread(fig).shape[:2]
+    assert w > 2.5 * h  # three panels: learned, fast marching, their difference
 
 
 BAD = [

@@ -322,6 +322,30 @@ def test_the_epoch_that_ends_a_time_budgeted_run_is_evaluated(tmp_path):
     assert len(records) < 1000 and len(calls) == 1 and "rel_error" in records[-1]
 
 
+def test_held_out_pairs_are_never_trained_on_and_their_loss_is_logged(tmp_path):
+    """The last val_pairs samples are poisoned with NaN: training on them would make the loss
+    NaN (or roll back); held out, only val_loss sees them. seen_loss is the trained pairs'."""
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    samples = _free_batch(n=600)
+    samples = Batch(*(x.float() for x in (samples.qs, samples.qg, samples.ss, samples.sg, samples.ns, samples.ng)))
+    samples.ss[-100:] = float("nan")
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 6, 64, 3
+    cfg.train.eval_every, cfg.train.val_pairs = 3, 100
+    cfg.train.rollback = False
+    _, records = train(robot, samples, cfg, progress=False)
+    assert all(np.isfinite(r["loss"]) for r in records)
+    assert [r["epoch"] for r in records if "val_loss" in r] == [3, 6]
+    assert np.isnan(records[-1]["val_loss"]) and np.isfinite(records[-1]["seen_loss"])
+    with pytest.raises(ValueError, match="val_pairs"):
+        cfg.train.val_pairs = 600
+        train(robot, samples, cfg, progress=False)
+    with pytest.raises(ConfigError, match="val_pairs"):
+        cfg.train.val_pairs, cfg.train.eval_every = 10, 0
+        train(robot, samples, cfg, progress=False)
+
+
 def test_the_loss_is_the_same_whichever_way_it_gets_grad_t():
     """train.input_grad picks autograd's double backward or forward tangents for grad_q T: the
     loss and its weight gradients must not depend on it."""

@@ -1,5 +1,7 @@
 """Time-field network: metric properties, input gradients (tangent path vs autograd vs finite
 differences), point-cloud conditioning."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -221,7 +223,19 @@ def test_the_planners_cost_is_never_below_the_straight_line_time():
     torch.testing.assert_close(gv, torch.where(below[:, None], unit, g_raw))
 
 
-@pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64})])
+def test_multi_scale_fourier_features_draw_their_high_share_at_the_high_scale():
+    from ntrl_core.model.fourier import FourierFeatures
+
+    one = FourierFeatures(2, 40, sigma=1.0, truncate=2.0, seed=3).B
+    two = FourierFeatures(2, 40, sigma=1.0, truncate=2.0, seed=3, sigma_high=8.0, high_share=0.25).B
+    # the same random draw; the last 10 columns are 8x the single-scale ones, within 2 sigma_high
+    torch.testing.assert_close(two[:, :30], one[:, :30])
+    torch.testing.assert_close(two[:, 30:], 8.0 * one[:, 30:])
+    assert float(two[:, 30:].abs().max()) <= 2 * math.pi * 8.0 * 2.0
+
+
+@pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64}),
+                                    (2, {"sigma_high": 6.0})])
 def test_the_numpy_copy_matches_the_torch_model(dof, kw):
     """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
     time and floored gradient as torch, in float32."""

@@ -12,11 +12,12 @@ class FourierFeatures(nn.Module):
 
     B ~ N(0, sigma^2), truncated to [-truncate, truncate] * sigma (the demo: sigma 1, truncation 2
     for point robots; sigma 0.2 for arms), drawn from ``seed`` so checkpoints need not store it
-    (they do anyway, as a buffer).
+    (they do anyway, as a buffer). ``sigma_high`` > 0: the last ``high_share`` of the frequencies
+    are drawn at that scale instead (multi-scale features, for fields with steep walls).
     """
 
     def __init__(self, dof: int, n_freq: int = 128, sigma: float = 1.0, truncate: float | None = 2.0,
-                 seed: int = 0) -> None:
+                 seed: int = 0, sigma_high: float = 0.0, high_share: float = 0.25) -> None:
         super().__init__()
         g = torch.Generator().manual_seed(seed)
         b = torch.randn(dof, n_freq, generator=g)
@@ -27,7 +28,10 @@ class FourierFeatures(nn.Module):
                 if not bad.any():
                     break
                 b[bad] = torch.randn(int(bad.sum()), generator=g)
-        self.register_buffer("B", 2 * math.pi * sigma * b)
+        scale = torch.full((n_freq,), float(sigma))
+        if sigma_high > 0:
+            scale[n_freq - int(round(high_share * n_freq)):] = float(sigma_high)
+        self.register_buffer("B", 2 * math.pi * scale * b)
         self.out_dim = 2 * n_freq
 
     def forward(self, q: Tensor) -> Tensor:

@@ -28,6 +28,10 @@ class ModelConfig:
     n_freq: int = 128
     sigma: float = 1.0
     truncate: float | None = 2.0
+    #: > 0: the last high_share of the Fourier frequencies are drawn at this scale instead of
+    #: sigma (multi-scale features; 0: one scale, the paper's)
+    sigma_high: float = 0.0
+    high_share: float = 0.25
     width: int = 256
     blocks: int = 2
     latent: int = 256  # a x b = 16 x 16
@@ -51,7 +55,8 @@ class TimeField(nn.Module):
         self.cfg = cfg = cfg or ModelConfig()
         self.dof = dof
         torch.manual_seed(cfg.seed)  # weight init; the Fourier matrix has its own generator
-        self.fourier = FourierFeatures(dof, cfg.n_freq, cfg.sigma, cfg.truncate, seed=cfg.seed)
+        self.fourier = FourierFeatures(dof, cfg.n_freq, cfg.sigma, cfg.truncate, seed=cfg.seed,
+                                       sigma_high=cfg.sigma_high, high_share=cfg.high_share)
         fin = self.fourier.out_dim
         self.encoder = PointCloudEncoder(dof, cfg.tokens, token_dim=cfg.token_dim) if cfg.point_cloud else None
         self.attention = CrossAttention(fin, cfg.token_dim, cfg.heads) if cfg.point_cloud else None
