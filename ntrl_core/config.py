@@ -109,6 +109,10 @@ class RunConfig:
                               "cannot trace autograd's double backward")
         if not isinstance(self.loss.td_points, int) or self.loss.td_points < 2:
             raise ConfigError(f"loss.td_points must be an integer of at least 2; got {self.loss.td_points!r}")
+        m = self.model
+        if not (m.sigma_high >= 0 and 0 <= m.high_share <= 1):
+            raise ConfigError(f"model.sigma_high must be >= 0 and model.high_share in [0, 1]; got "
+                              f"{m.sigma_high!r}, {m.high_share!r}")
         vp = self.train.val_pairs
         if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
             raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")

@@ -264,7 +264,9 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("loss: {td_points: 1}", "td_points"),
                                          ("train: {lr_schedule: linear}", "lr_schedule"),
                                          ("train: {input_grad: finite}", "input_grad"),
-                                         ("train: {compile: true, input_grad: autograd}", "compile")])
+                                         ("train: {compile: true, input_grad: autograd}", "compile"),
+                                         ("model: {high_share: 1.5}", "high_share"),
+                                         ("train: {val_pairs: -1, eval_every: 10}", "val_pairs")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
