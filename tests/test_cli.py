@@ -183,3 +183,33 @@ def test_console_script_reports_errors_without_traceback(run):
     p = subprocess.run([sys.executable, "-m", "ntrl_core.cli", "plan", str(run / "run"), "--start", "9", "9",
                         "--goal", "1", "1"], capture_output=True, text=True)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "outside the scene bounds" in p.stderr
+
+
+def _script(name: str, *args: str) -> subprocess.CompletedProcess:
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / name
+    return subprocess.run([sys.executable, str(path), *args], capture_output=True, text=True, timeout=300)
+
+
+def test_diag_loss_at_truth_finds_the_true_field_below_a_barely_trained_one(run, tmp_path):
+    out = tmp_path / "truth.json"
+    p = _script("diag_loss_at_truth.py", str(run / "run"), "--grid", "128", "--anchors", "2", "--goals", "300",
+                "--json", str(out))
+    assert p.returncode == 0, p.stderr
+    d = json.loads(out.read_text())
+    assert 0 < d["loss"]["truth"] < 0.5 * d["loss"]["model"]
+    assert abs(sum(d["share"].values()) - 1) < 1e-9
+
+
+def test_diag_maze_fit_fits_and_logs_the_ntrl_loss_of_the_fit(run, tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(TINY.replace("n_pairs: 3000", f"n_pairs: 3000, cache_dir: {tmp_path}"))
+    out = tmp_path / "fit.json"
+    p = _script("diag_maze_fit.py", str(run / "scene.yaml"), "--same-pde", "--grid", "24", "--goals", "4",
+                "--steps", "40", "--eval-every", "20", "--loss-pairs", "400", "--config", str(cfg), "--json", str(out))
+    assert p.returncode == 0, p.stderr
+    log = json.loads(out.read_text())["log"]
+    assert [r["step"] for r in log] == [20, 40]
+    for r in log:
+        assert all(np.isfinite(r[k]) and r[k] >= 0 for k in ("ntrl_loss", "eikonal", "td", "normal", "rel_error"))
