@@ -28,6 +28,13 @@ class Batch:
     def to(self, device: torch.device | str) -> Batch:
         return Batch(*(getattr(self, k).to(device) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
 
+    def rows(self, idx) -> Batch:
+        """The pairs at ``idx`` (an index tensor or a slice)."""
+        return Batch(*(getattr(self, k)[idx] for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+
+    def __len__(self) -> int:
+        return self.qs.shape[0]
+
 
 @dataclass
 class LossConfig:
@@ -149,3 +156,17 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
     logs = {k: v.detach().mean() for k, v in parts.items()}
     logs["T_mean"] = t.detach().mean()
     return total.mean(), logs
+
+
+def mean_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
+              ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
+              input_grad: str = "autograd", chunk: int = 2000) -> dict[str, float]:
+    """ntrl_loss over all of ``batch`` in chunks, for evaluation (nothing is stepped):
+    {"loss": the mean loss, and each term's mean as ntrl_loss logs it}."""
+    sums: dict[str, float] = {}
+    for i in range(0, len(batch), chunk):
+        part = batch.rows(slice(i, i + chunk))
+        loss, terms = ntrl_loss(model, part, cfg, lower, upper, ctx, speed, input_grad)
+        for k, v in {"loss": loss, **terms}.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach()) * len(part)
+    return {k: v / len(batch) for k, v in sums.items()}

@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import RunConfig
-from .losses import Batch, ntrl_loss
+from .losses import Batch, mean_loss, ntrl_loss
 from .model.timefield import TimeField
 from .robot import Robot
 from .speed import SpeedField
@@ -36,23 +36,14 @@ def _as_list(x) -> list:
     return list(x) if isinstance(x, (list, tuple)) else [x]
 
 
-def _rows(b: Batch, idx) -> Batch:
-    return Batch(b.qs[idx], b.qg[idx], b.ss[idx], b.sg[idx], b.ns[idx], b.ng[idx])
-
-
-def _held_out_loss(model: TimeField, vals: list[Batch], bounds, clouds, speeds, chunk: int, loss_fn) -> float:
-    """The mean loss over every scene's pairs in ``vals``, in chunks of a training batch; the
-    loss needs grad_q T, so autograd stays on, but nothing is stepped."""
+def _held_out_loss(model: TimeField, vals: list[Batch], bounds, clouds, speeds, cfg: RunConfig,
+                   input_grad: str) -> float:
+    """The mean loss over every scene's pairs in ``vals`` (evaluated, not stepped)."""
     total = 0.0
     for val, (lower, upper), cl, sp in zip(vals, bounds, clouds, speeds):
-        n, acc = val.qs.shape[0], 0.0
-        for i in range(0, n, chunk):
-            batch = _rows(val, slice(i, i + chunk))
-            ctx = model.encode_cloud(cl) if cl is not None else None
-            loss, _ = loss_fn(batch, lower, upper, ctx, sp)
-            acc += float(loss.detach()) * batch.qs.shape[0]
-        total += acc / n / len(vals)
-    return round(total, 8)
+        ctx = model.encode_cloud(cl) if cl is not None else None
+        total += mean_loss(model, val, cfg.loss, lower, upper, ctx, sp, input_grad, cfg.train.batch_size)["loss"]
+    return round(total / len(vals), 8)
 
 
 def train(
@@ -100,11 +91,13 @@ def train(
     clouds = [c.to(device) if c is not None else None for c in clouds]
     per_scene = max(1, tc.batch_size // len(robots))
     if tc.val_pairs:
-        if any(d.qs.shape[0] <= tc.val_pairs for d in datas):
+        if any(len(d) <= tc.val_pairs for d in datas):
             raise ValueError(f"train.val_pairs ({tc.val_pairs}) must be below every scene's number of samples")
         # the last pairs of each scene's samples (already in random order) are never trained on
-        vals = [_rows(d, slice(d.qs.shape[0] - tc.val_pairs, None)) for d in datas]
-        datas = [_rows(d, slice(0, d.qs.shape[0] - tc.val_pairs)) for d in datas]
+        vals = [d.rows(slice(len(d) - tc.val_pairs, None)) for d in datas]
+        datas = [d.rows(slice(0, len(d) - tc.val_pairs)) for d in datas]
+        # as many trained pairs, for a like-for-like comparison
+        seen = [d.rows(slice(0, tc.val_pairs)) for d in datas]
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
 
     # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
@@ -142,7 +135,7 @@ def train(
                 loss, parts = 0.0, {}
                 for data, (lower, upper), cl, sp in zip(datas, bounds, clouds, speeds):
                     idx = torch.randint(data.qs.shape[0], (per_scene,), generator=gen).to(device)
-                    batch = _rows(data, idx)
+                    batch = data.rows(idx)
                     ctx = model.encode_cloud(cl) if cl is not None else None
                     s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp)
                     loss = loss + s_loss / len(datas)
@@ -174,10 +167,8 @@ def train(
             last = epoch == tc.epochs or out_of_time
             # the epoch that ends the run is always evaluated, or its training would be thrown away
             if tc.val_pairs and (epoch % tc.eval_every == 0 or last):
-                # the same number of pairs it trains on, for a like-for-like comparison
-                rec["val_loss"] = _held_out_loss(model, vals, bounds, clouds, speeds, per_scene, loss_fn)
-                seen = [_rows(d, slice(0, tc.val_pairs)) for d in datas]
-                rec["seen_loss"] = _held_out_loss(model, seen, bounds, clouds, speeds, per_scene, loss_fn)
+                rec["val_loss"] = _held_out_loss(model, vals, bounds, clouds, speeds, cfg, input_grad)
+                rec["seen_loss"] = _held_out_loss(model, seen, bounds, clouds, speeds, cfg, input_grad)
             if evaluator is not None and tc.eval_every and (epoch % tc.eval_every == 0 or last):
                 model.eval()
                 rec.update(evaluator(model))

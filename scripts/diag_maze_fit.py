@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from ntrl_core.baselines.fmm import fmm_travel_time, grid_centres, grid_points  # noqa: E402
 from ntrl_core.config import RunConfig, defaults_for_kind  # noqa: E402
 from ntrl_core.evaluate import default_eval_goals, fmm_error  # noqa: E402
-from ntrl_core.losses import Batch, ntrl_loss  # noqa: E402
+from ntrl_core.losses import mean_loss  # noqa: E402
 from ntrl_core.model.timefield import TimeField  # noqa: E402
 from ntrl_core.robot import PointRobot  # noqa: E402
 from ntrl_core.samples import make_samples  # noqa: E402
@@ -82,19 +82,13 @@ def main() -> int:
     x, g, t_ref = fmm_pairs(robot, speed, a.goals, a.grid, a.seed, a.same_pde)
     loss_of = None
     if a.loss_pairs:
-        held = make_samples(robot, speed, cfg.samples)
-        held = Batch(*(v[-a.loss_pairs:] for v in (held.qs, held.qg, held.ss, held.sg, held.ns, held.ng)))
+        held = make_samples(robot, speed, cfg.samples).rows(slice(-a.loss_pairs, None))
         lo, hi = (torch.as_tensor(v, dtype=torch.float32) for v in (robot.lower, robot.upper))
 
         def loss_of(m: TimeField) -> dict[str, float]:
             """The loss and its terms' unweighted means (as the training log has them)."""
-            sums: dict[str, float] = {}
-            for i in range(0, a.loss_pairs, 2000):
-                b = Batch(*(v[i:i + 2000] for v in (held.qs, held.qg, held.ss, held.sg, held.ns, held.ng)))
-                loss, parts = ntrl_loss(m, b, cfg.loss, lo, hi, speed=speed, input_grad="autograd")
-                for k, v in {"ntrl_loss": loss, **parts}.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach()) * len(b.qs)
-            return {k: v / a.loss_pairs for k, v in sums.items()}
+            out = mean_loss(m, held, cfg.loss, lo, hi, speed=speed)
+            return {"ntrl_loss": out.pop("loss"), **out}
     model = TimeField(robot.dof, cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     tc = cfg.train

@@ -213,3 +213,5 @@ def test_diag_maze_fit_fits_and_logs_the_ntrl_loss_of_the_fit(run, tmp_path):
     assert [r["step"] for r in log] == [20, 40]
     for r in log:
         assert all(np.isfinite(r[k]) and r[k] >= 0 for k in ("ntrl_loss", "eikonal", "td", "normal", "rel_error"))
+    # the regression does fit: its error falls from one evaluation to the next (31 -> 26 % here)
+    assert log[1]["rel_error_same_pde"] < log[0]["rel_error_same_pde"]

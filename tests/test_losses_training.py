@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from ntrl_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ntrl_core.config import ConfigError, RunConfig
-from ntrl_core.losses import Batch, LossConfig, _step_cost, ntrl_loss
+from ntrl_core.losses import Batch, LossConfig, _step_cost, mean_loss, ntrl_loss
 from ntrl_core.model import ModelConfig, TimeField
 from ntrl_core.robot import PointRobot
 from ntrl_core.samples import SampleConfig, make_samples
@@ -346,6 +346,18 @@ def test_held_out_pairs_are_never_trained_on_and_their_loss_is_logged(tmp_path):
     with pytest.raises(ConfigError, match="val_pairs"):
         cfg.train.val_pairs, cfg.train.eval_every = 10, 0
         train(robot, samples, cfg, progress=False)
+
+
+def test_mean_loss_in_uneven_chunks_equals_the_loss_of_the_whole_batch():
+    m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16))
+    b = _free_batch(n=256)
+    b = Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
+    lo, hi = LO.float(), HI.float()
+    whole, terms = ntrl_loss(m, b, LossConfig(), lo, hi, input_grad="autograd")
+    got = mean_loss(m, b, LossConfig(), lo, hi, chunk=100)  # 100 + 100 + 56
+    assert got["loss"] == pytest.approx(float(whole), rel=1e-5)
+    for k, v in terms.items():
+        assert got[k] == pytest.approx(float(v), rel=1e-5)
 
 
 def test_the_loss_is_the_same_whichever_way_it_gets_grad_t():
