@@ -41,9 +41,11 @@ def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarr
     T 3 % above the converged solution, docs/RESULTS.md 3h).
     """
     errs: dict[str, list[float]] = {k: [] for k in ("abs_error", "rel_error", "abs_error_same_pde",
-                                                     "rel_error_same_pde")}
+                                                     "rel_error_same_pde", "spurious_minima")}
     for goal in np.atleast_2d(goals):
         t = field_on_grid(model, robot, goal, n, ctx)
+        reached = np.isfinite(fmm_travel_time(robot, speed, goal, n, through_obstacles=False).T)
+        errs["spurious_minima"].append(spurious_minima(t, reached, robot, goal))
         for suffix, through in (("", False), ("_same_pde", True)):
             ref = fmm_travel_time(robot, speed, goal, n, through_obstacles=through).T
             ok = np.isfinite(ref)
@@ -55,6 +57,24 @@ def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarr
             errs["abs_error" + suffix].append(float(err.mean()))
             errs["rel_error" + suffix].append(float(err.mean() / max(ref[ok].mean(), 1e-12)))
     return {k: float(np.mean(v)) for k, v in errs.items()}
+
+
+def spurious_minima(t: np.ndarray, free: np.ndarray, robot: Robot, goal: np.ndarray, goal_cells: float = 3.0
+                    ) -> int:
+    """Local minima of a travel-time grid ``t`` (n^dim, cell centres as field_on_grid's) away from
+    its goal: the connected regions of ``free`` cells no higher than any free neighbour (3^dim
+    neighbourhood), not counting those within ``goal_cells`` cells of the goal. The true field
+    has none; a learned one's are where descent stalls, and a lower loss can hide more of them
+    as sharper valleys (docs/RESULTS.md 3l)."""
+    from scipy import ndimage
+
+    n = t.shape[0]
+    tt = np.where(free & np.isfinite(t), t, np.inf)
+    low = np.isfinite(tt) & (tt <= ndimage.minimum_filter(tt, size=3, mode="constant", cval=np.inf))
+    pts = grid_points(grid_centres(robot, n)).reshape(*t.shape, -1)
+    cell = float(np.max((np.asarray(robot.upper) - np.asarray(robot.lower)) / n))
+    low &= np.linalg.norm(pts - np.asarray(goal), axis=-1) > goal_cells * cell
+    return int(ndimage.label(low, structure=np.ones((3,) * t.ndim))[1])
 
 
 def _resample(fine: np.ndarray, robot: Robot, m: int, n: int) -> np.ndarray:

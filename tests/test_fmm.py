@@ -240,3 +240,26 @@ def test_a_finer_reference_resampled_at_the_coarse_cells_is_closer_to_the_truth(
     assert np.isfinite(f[ok]).all()  # every free coarse cell has free fine neighbours
     assert np.isnan(f[np.isnan(c)]).mean() > 0.9  # deep inside the disc: no free neighbour
     np.testing.assert_allclose(f[ok], c[ok], rtol=0.05, atol=0.01)  # the same field, finer
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_spurious_minima_counts_the_valleys_of_a_field_but_not_its_goal(dim: int) -> None:
+    """evaluate.spurious_minima: fast marching's field has none; each dip cut into it away from
+    the goal is one region; a dip beside the goal, or inside an obstacle, is not counted."""
+    from ntrl_core.evaluate import spurious_minima
+
+    rob = PointRobot(Scene(dim, [0.0] * dim, [1.0] * dim, obstacles=[Disc([0.75] * dim, 0.15)]))
+    n, goal = 24, np.full(dim, -0.3)
+    t = fmm_travel_time(rob, constant_speed(rob), goal, n).T
+    free = np.isfinite(t)
+    assert spurious_minima(t, free, rob, goal) == 0
+    pts = grid_points(grid_centres(rob, n)).reshape(*t.shape, dim)
+
+    def dip(at, depth=1.0, width=0.05):
+        return depth * np.exp(-np.sum((pts - np.asarray(at)) ** 2, axis=-1) / width**2)
+
+    far = [np.r_[0.3, -0.3, [0.0] * (dim - 2)], np.r_[-0.3, 0.3, [0.0] * (dim - 2)]]
+    valleys = t - dip(far[0]) - dip(far[1]) - dip(goal + 0.05)  # two far dips, one at the goal
+    assert spurious_minima(valleys, free, rob, goal) == 2
+    inside = np.where(free, t, -5.0)  # obstacle cells are left out, however low
+    assert spurious_minima(inside, free, rob, goal) == 0
