@@ -57,6 +57,11 @@ class TrainConfig:
     #: as val_loss every eval_every epochs. A loss that falls on the training pairs while it
     #: rises here means the field fits its samples, not the PDE between them
     val_pairs: int = 0
+    #: draw training pairs by their last loss (residual-based resampling): a pair's chance goes
+    #: as (its loss / its batch's mean loss) ** priority; 0 = uniform draws, the default
+    priority: float = 0.0
+    #: with priority > 0, this share of every batch is still drawn uniformly, so every pair is seen
+    priority_uniform: float = 0.5
 
 
 @dataclass
@@ -113,9 +118,18 @@ class RunConfig:
         if not (m.sigma_high >= 0 and 0 <= m.high_share <= 1):
             raise ConfigError(f"model.sigma_high must be >= 0 and model.high_share in [0, 1]; got "
                               f"{m.sigma_high!r}, {m.high_share!r}")
+        if not (isinstance(m.grid_levels, int) and m.grid_levels >= 0) or (m.grid_levels and not (
+                m.grid_features >= 1 and 1 <= m.grid_min_res <= m.grid_max_res and m.grid_table_size >= 1)):
+            raise ConfigError(f"model.grid_levels must be an integer >= 0; with grid levels, grid_features >= 1, "
+                              f"1 <= grid_min_res <= grid_max_res and grid_table_size >= 1; got {m.grid_levels!r}, "
+                              f"{m.grid_features!r}, {m.grid_min_res!r}, {m.grid_max_res!r}, {m.grid_table_size!r}")
         vp = self.train.val_pairs
         if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
             raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")
+        t = self.train
+        if not (t.priority >= 0 and 0 <= t.priority_uniform <= 1):
+            raise ConfigError(f"train.priority must be >= 0 and train.priority_uniform in [0, 1]; got "
+                              f"{t.priority!r}, {t.priority_uniform!r}")
 
     @classmethod
     def from_yaml(cls, path: str | Path, base: RunConfig | None = None) -> RunConfig:

@@ -96,8 +96,9 @@ def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
-              input_grad: str = "tangent") -> tuple[Tensor, dict[str, Tensor]]:
+              input_grad: str = "tangent", per_pair: bool = False) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
+    per_pair: the logs also hold "per_pair", each pair's detached loss (B,).
 
     lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path".
     input_grad: "tangent" (forward tangents) or "autograd" (double backward) for grad_q T."""
@@ -155,6 +156,8 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
 
     logs = {k: v.detach().mean() for k, v in parts.items()}
     logs["T_mean"] = t.detach().mean()
+    if per_pair:
+        logs["per_pair"] = total.detach()
     return total.mean(), logs
 
 

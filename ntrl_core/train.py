@@ -32,6 +32,17 @@ def cosine_scale(frac: float, final_ratio: float) -> float:
     return final_ratio + (1 - final_ratio) * 0.5 * (1 + math.cos(math.pi * min(max(frac, 0.0), 1.0)))
 
 
+def param_groups(model: TimeField, weight_decay: float) -> list[dict]:
+    """AdamW's groups: grid tables without weight decay (a cell the batches rarely reach would
+    otherwise decay towards zero between its updates), every other weight with it."""
+    grid = [p for n, p in model.named_parameters() if n.startswith("grid.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("grid.")]
+    groups = [{"params": rest, "weight_decay": weight_decay}]
+    if grid:
+        groups.append({"params": grid, "weight_decay": 0.0})
+    return groups
+
+
 def _as_list(x) -> list:
     return list(x) if isinstance(x, (list, tuple)) else [x]
 
@@ -44,6 +55,33 @@ def _held_out_loss(model: TimeField, vals: list[Batch], bounds, clouds, speeds, 
         ctx = model.encode_cloud(cl) if cl is not None else None
         total += mean_loss(model, val, cfg.loss, lower, upper, ctx, sp, input_grad, cfg.train.batch_size)["loss"]
     return round(total / len(vals), 8)
+
+
+class PairDraw:
+    """Draws each step's pair indices: uniformly, or (priority > 0) partly by each pair's last loss.
+
+    A drawn pair's score is its loss over its batch's mean, so scores recorded early, when every
+    loss was larger, stay comparable with recent ones; pairs never drawn yet score 1 (average)."""
+
+    def __init__(self, n: int, priority: float, uniform_share: float, gen: torch.Generator):
+        self.n, self.priority, self.uniform_share, self.gen = n, priority, uniform_share, gen
+        self.score = torch.ones(n) if priority > 0 else None
+
+    def draw(self, k: int) -> torch.Tensor:
+        """-> (k,) indices into the pairs (on the CPU)."""
+        if self.score is None:
+            return torch.randint(self.n, (k,), generator=self.gen)
+        n_uniform = int(round(k * self.uniform_share))
+        uniform = torch.randint(self.n, (n_uniform,), generator=self.gen)
+        weighted = torch.multinomial(self.score.pow(self.priority), k - n_uniform, replacement=True,
+                                     generator=self.gen)
+        return torch.cat([uniform, weighted])
+
+    def update(self, idx: torch.Tensor, per_pair: torch.Tensor) -> None:
+        """Record the losses (k,) of the pairs ``idx`` (k,) just trained on."""
+        if self.score is not None:
+            loss = per_pair.detach().float().cpu()
+            self.score[idx.cpu()] = (loss / loss.mean().clamp_min(1e-20)).clamp_min(1e-6)
 
 
 def train(
@@ -85,7 +123,7 @@ def train(
     if len(speeds) != len(robots):
         raise ValueError("train: one speed field per scene")
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=tc.lr)
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
                torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]
     clouds = [c.to(device) if c is not None else None for c in clouds]
@@ -99,12 +137,13 @@ def train(
         # as many trained pairs, for a like-for-like comparison
         seen = [d.rows(slice(0, tc.val_pairs)) for d in datas]
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
+    draws = [PairDraw(len(d), tc.priority, tc.priority_uniform, gen) for d in datas]
 
     # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
     input_grad = tc.input_grad if tc.input_grad != "auto" else ("tangent" if tc.compile else "autograd")
 
     def loss_fn(batch: Batch, lower, upper, ctx, sp):
-        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad)
+        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad, per_pair=tc.priority > 0)
 
     step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
 
@@ -133,11 +172,13 @@ def train(
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
                 loss, parts = 0.0, {}
-                for data, (lower, upper), cl, sp in zip(datas, bounds, clouds, speeds):
-                    idx = torch.randint(data.qs.shape[0], (per_scene,), generator=gen).to(device)
-                    batch = data.rows(idx)
+                for data, draw, (lower, upper), cl, sp in zip(datas, draws, bounds, clouds, speeds):
+                    idx = draw.draw(per_scene)
+                    batch = data.rows(idx.to(device))
                     ctx = model.encode_cloud(cl) if cl is not None else None
                     s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp)
+                    if "per_pair" in s_parts:
+                        draw.update(idx, s_parts.pop("per_pair"))
                     loss = loss + s_loss / len(datas)
                     for k, v in s_parts.items():
                         parts[k] = parts.get(k, 0.0) + v / len(datas)

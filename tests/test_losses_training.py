@@ -266,7 +266,11 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("train: {input_grad: finite}", "input_grad"),
                                          ("train: {compile: true, input_grad: autograd}", "compile"),
                                          ("model: {high_share: 1.5}", "high_share"),
-                                         ("train: {val_pairs: -1, eval_every: 10}", "val_pairs")])
+                                         ("train: {val_pairs: -1, eval_every: 10}", "val_pairs"),
+                                         ("train: {priority: -1}", "priority"),
+                                         ("train: {priority: 1, priority_uniform: 2}", "priority"),
+                                         ("model: {grid_levels: 4, grid_min_res: 64, grid_max_res: 16}", "grid"),
+                                         ("model: {grid_levels: -2}", "grid_levels")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
@@ -423,3 +427,61 @@ def test_p_ntf_loss_adds_the_viscosity_term_and_trains():
         assert torch.isfinite(loss) and all(torch.isfinite(x).all() for x in grads if x is not None)
         losses.append(float(loss))
     assert losses[0] != losses[1]
+
+
+def test_priority_draws_favour_the_pairs_with_the_largest_last_loss():
+    """train.priority: a pair's chance goes as its loss over its batch's mean, to the power;
+    priority_uniform of every draw stays uniform, so no pair is starved."""
+    from ntrl_core.train import PairDraw
+
+    gen = torch.Generator().manual_seed(0)
+    flat = PairDraw(1000, 0.0, 0.5, torch.Generator().manual_seed(0))
+    assert flat.score is None  # the default draws as before: uniformly, nothing recorded
+    torch.testing.assert_close(flat.draw(64), torch.randint(1000, (64,), generator=torch.Generator().manual_seed(0)))
+    d = PairDraw(1000, 1.0, 0.25, gen)
+    idx = torch.arange(1000)
+    d.update(idx, torch.where(idx < 10, 100.0, 1.0))  # ten pairs with 100x the loss of the rest
+    picks = torch.cat([d.draw(400) for _ in range(50)])
+    uniform, weighted = picks.view(50, 400)[:, :100], picks.view(50, 400)[:, 100:]
+    # weighted draws: the ten hold 10 * 100 / (10 * 100 + 990) = 50 % of the mass; uniform ones 1 %
+    assert 0.45 < float((weighted < 10).float().mean()) < 0.55
+    assert float((uniform < 10).float().mean()) < 0.03
+    # scores are relative to the batch's mean, so a later batch of smaller losses compares alike
+    d.update(idx[:10], torch.full((10,), 1e-3))
+    assert torch.allclose(d.score[:10], torch.ones(10))
+
+
+def test_priority_training_runs_and_records_each_drawn_pairs_loss(tmp_path, monkeypatch):
+    import ntrl_core.train as train_mod
+
+    made = []
+    real = train_mod.PairDraw
+
+    def spy(*a):
+        made.append(real(*a))
+        return made[-1]
+
+    monkeypatch.setattr(train_mod, "PairDraw", spy)
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 4, 64, 2
+    cfg.train.priority = 1.0
+    samples = _free_batch(n=300)
+    samples = Batch(*(x.float() for x in (samples.qs, samples.qg, samples.ss, samples.sg, samples.ns, samples.ng)))
+    _, records = train(robot, samples, cfg, progress=False)
+    assert all(np.isfinite(r["loss"]) for r in records) and "per_pair" not in records[-1]
+    score = made[0].score
+    assert score is not None and int((score != 1.0).sum()) > 50  # drawn pairs carry their own scores
+
+
+def test_grid_tables_train_without_weight_decay():
+    from ntrl_core.train import param_groups
+
+    m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16, grid_levels=2, grid_min_res=4,
+                                 grid_max_res=8))
+    groups = param_groups(m, 0.1)
+    assert [g["weight_decay"] for g in groups] == [0.1, 0.0]
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in m.grid.parameters()}
+    assert sum(len(g["params"]) for g in groups) == len(list(m.parameters()))
+    assert len(param_groups(TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16)), 0.1)) == 1

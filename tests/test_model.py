@@ -344,3 +344,54 @@ def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch)
         assert blas_threads() == [1] * len(before)
     assert seen and all(n == [1] * len(before) for n in seen)
     assert len(switches) == 1 and blas_threads() == before
+
+
+def _grid_model(dof, **kw):
+    m = _model(dof, grid_levels=3, grid_features=2, grid_min_res=3, grid_max_res=12, grid_table_size=100, **kw)
+    with torch.no_grad():  # tables start near zero; give them values the test can see
+        for p in m.grid.tables:
+            p.uniform_(-0.5, 0.5)
+    return m
+
+
+@pytest.mark.parametrize("dof", [2, 3])
+def test_grid_features_tangents_and_weight_gradients_match_autograd(dof):
+    """Grid features (model/grid.py) beside the Fourier ones: the tangent pass, autograd and
+    the weight gradients of grad_q T agree; with table_size 100 the finer levels are hashed."""
+    m = _grid_model(dof)
+    assert m.grid.hashed[-1] and not m.grid.hashed[0]
+    g = torch.Generator().manual_seed(7)
+    qs = torch.rand(9, dof, generator=g, dtype=torch.float64) - 0.5
+    qg = torch.rand(9, dof, generator=g, dtype=torch.float64) - 0.5
+    grads = []
+    for fn in (m.time_and_grad, m.time_and_grad_autograd):
+        m.zero_grad()
+        t, gs, gg = fn(qs, qg)
+        (t.sum() + (gs**2).sum() + gg.norm(dim=-1).sum()).backward()
+        grads.append((t.detach(), gs.detach(), torch.cat([p.grad.flatten() for p in m.grid.parameters()])))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+    assert float(grads[0][2].abs().sum()) > 0  # the tables do get gradients
+    h = 1e-6
+    e = torch.zeros(dof, dtype=torch.float64)
+    e[0] = h
+    fd = (m(qs + e, qg) - m(qs - e, qg)) / (2 * h)
+    torch.testing.assert_close(grads[0][1][:, 0], fd, atol=1e-5, rtol=1e-5)
+
+
+def test_a_grid_cell_moves_the_field_only_where_it_is_read():
+    """The point of grid features: one table entry changes f only in the cells around its node."""
+    m = _grid_model(2)
+    level = 0  # dense: 4 x 4 nodes over [-1/2, 1/2]^2, cells of 1/3
+    r = m.grid.res[level]
+    node = 1 * (r + 1) + 1  # the node at (-1/2 + 1/3, -1/2 + 1/3)
+    q = torch.tensor([[-0.5 + 0.3, -0.5 + 0.3], [0.4, 0.4], [-0.4, 0.35]], dtype=torch.float64)
+    with torch.no_grad():
+        before = m.embed(q)
+        m.grid.tables[level][node] += 1.0
+        after = m.embed(q)
+    moved = (after - before).abs().amax(-1)
+    assert moved[0] > 1e-3 and float(moved[1:].max()) == 0.0
+    from ntrl_core.model.numpy_field import NumpyField
+
+    assert NumpyField.of(m.float()) is None  # the planners' numpy copy does not mirror grids

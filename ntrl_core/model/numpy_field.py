@@ -6,7 +6,7 @@ a tangent pass than computing them. The same float32 arithmetic in numpy is 2.5-
 there (docs/RESULTS.md 2g); on large batches torch is as fast or faster, so FieldCostToGo uses
 this copy only below a size limit.
 
-The copy covers metric models without a point-cloud encoder whose metric has a closed-form
+The copy covers metric models without a point-cloud encoder or grid features whose metric has a closed-form
 gradient (L1-of-L-infinity, Euclidean): ``NumpyField.of(model)`` gives None for the others. It
 holds the weights as they were when it was made; ``stale(model)`` says when they changed.
 
@@ -77,7 +77,7 @@ class NumpyField:
     @classmethod
     def of(cls, model: TimeField) -> NumpyField | None:
         """The copy, or None where it does not apply (other kinds, metrics or a cloud encoder)."""
-        if (model.cfg.kind != "metric" or model.attention is not None
+        if (model.cfg.kind != "metric" or model.attention is not None or model.grid is not None
                 or type(model.metric) not in (L1LInf, Euclidean)):
             return None
         return cls(model)

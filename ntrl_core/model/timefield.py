@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from .encoder import CrossAttention, PointCloudEncoder
 from .fourier import FourierFeatures
+from .grid import GridFeatures
 from .metrics import make_metric
 from .pirate import PirateTrunk
 
@@ -32,6 +33,14 @@ class ModelConfig:
     #: sigma (multi-scale features; 0: one scale, the paper's)
     sigma_high: float = 0.0
     high_share: float = 0.25
+    #: > 0: learned multi-resolution grid features (model/grid.py) beside the Fourier features,
+    #: grid_levels tables from grid_min_res to grid_max_res cells a side, grid_features each;
+    #: 0: Fourier features only, the paper's. Planners then run the torch model (no numpy copy)
+    grid_levels: int = 0
+    grid_features: int = 2
+    grid_min_res: int = 16
+    grid_max_res: int = 256
+    grid_table_size: int = 2 ** 18
     width: int = 256
     blocks: int = 2
     latent: int = 256  # a x b = 16 x 16
@@ -57,7 +66,9 @@ class TimeField(nn.Module):
         torch.manual_seed(cfg.seed)  # weight init; the Fourier matrix has its own generator
         self.fourier = FourierFeatures(dof, cfg.n_freq, cfg.sigma, cfg.truncate, seed=cfg.seed,
                                        sigma_high=cfg.sigma_high, high_share=cfg.high_share)
-        fin = self.fourier.out_dim
+        self.grid = GridFeatures(dof, cfg.grid_levels, cfg.grid_features, cfg.grid_min_res, cfg.grid_max_res,
+                                 cfg.grid_table_size, seed=cfg.seed) if cfg.grid_levels else None
+        fin = self.fourier.out_dim + (self.grid.out_dim if self.grid is not None else 0)
         self.encoder = PointCloudEncoder(dof, cfg.tokens, token_dim=cfg.token_dim) if cfg.point_cloud else None
         self.attention = CrossAttention(fin, cfg.token_dim, cfg.heads) if cfg.point_cloud else None
         self.trunk = PirateTrunk(fin, cfg.width, cfg.blocks, cfg.latent)
@@ -83,6 +94,8 @@ class TimeField(nn.Module):
     def embed(self, q: Tensor, ctx: Tensor | None = None) -> Tensor:
         """q: (B, dof) -> f(q): (B, latent)."""
         x = self.fourier(q)
+        if self.grid is not None:
+            x = torch.cat([x, self.grid(q)], dim=-1)
         if self.attention is not None:
             x = self.attention(x, ctx)
         return self.trunk(x)
@@ -90,6 +103,9 @@ class TimeField(nn.Module):
     def embed_tangent(self, q: Tensor, ctx: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """q: (B, dof) -> (f (B, latent), df/dq (B, dof, latent))."""
         x, tx = self.fourier.forward_tangent(q)
+        if self.grid is not None:
+            xg, txg = self.grid.forward_tangent(q)
+            x, tx = torch.cat([x, xg], dim=-1), torch.cat([tx, txg], dim=-1)
         if self.attention is not None:
             x, tx = self.attention.forward_tangent(x, tx, ctx)
         return self.trunk.forward_tangent(x, tx)
