@@ -241,7 +241,8 @@ def cmd_fmm_error(args) -> int:
         raise UsageError(f"--ref-grid ({args.ref_grid}) must be at least --grid ({args.grid})")
     e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx, ref_grid=args.ref_grid)
     print(json.dumps({"mean_abs_error": e["abs_error"] * run.scene.scale, "mean_rel_error": e["rel_error"],
-                      "spurious_minima": e["spurious_minima"], "grid": args.grid, "ref_grid": args.ref_grid or args.grid, "goals": len(goals),
+                      "spurious_minima": e["spurious_minima"], "grid": args.grid,
+                      "ref_grid": args.ref_grid or args.grid, "goals": len(goals),
                       "units": "scene"}))
     return 0
 

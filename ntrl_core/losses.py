@@ -54,16 +54,27 @@ class LossConfig:
     td_points: int = 3
     #: P-NTFields viscosity epsilon (0 = off): S* (|grad T| - eps Lap T) = 1
     viscosity: float = 0.0
+    #: L_SC, a penalty on convex kinks: w_semiconcave * relu(D2 / h - semiconcave_tol)^2 at each
+    #: end, D2 = T(q + h v) + T(q - h v) - 2 T(q) along a random unit v, h = semiconcave_step,
+    #: where S* = 1 at all three points. The true field is semiconcave there (D2 <= h^2 / r, r
+    #: the distance to the corner its geodesic wraps); spurious valleys, the low-loss wrong
+    #: fields' signature, are convex kinks with D2 ~ h |grad T| (docs/RESULTS.md 3l). Needs the
+    #: speed field (ntrl_loss(..., speed=...)). Off by default until measured
+    semiconcave: bool = False
+    w_semiconcave: float = 0.1
+    semiconcave_tol: float = 0.3
+    semiconcave_step: float = 0.01
     #: the normal term's weight is (normal_offset - S*): 1.001 in the demo, so it never vanishes
     normal_offset: float = 1.001
 
 
-def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
-                   h: float = 1e-2) -> tuple[Tensor, Tensor]:
-    """Unbiased (Hutchinson) finite-difference Laplacians of T in q_s and in q_g: dof * v^T H v
-    along one random unit direction v per sample and end. fs, fg, t: the batch's embeddings and
-    T, reused: only the four shifted ends are embedded (4B points, where evaluating T at each
-    shifted pair took 12B)."""
+def _second_differences(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
+                        h: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Central second differences of T along one random unit direction per sample and end:
+    -> (D2 in q_s (B,), D2 in q_g (B,), the four shifted ends (4B, dof): q_s + h v, q_s - h v,
+    q_g + h v', q_g - h v'). D2 = T(q + h v) + T(q - h v) - 2 T(q). fs, fg, t: the batch's
+    embeddings and T, reused: only the four shifted ends are embedded (4B points, where
+    evaluating T at each shifted pair took 12B)."""
     vs = torch.randn_like(qs)
     vs = vs / vs.norm(dim=-1, keepdim=True)
     vg = torch.randn_like(qg)
@@ -72,9 +83,17 @@ def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Ten
     f = model.embed(moved, ctx)
     sp, sm, gp, gm = moved.split(qs.shape[0])
     fsp, fsm, fgp, fgm = f.split(qs.shape[0])
-    lap_s = model.time_from_embeddings(sp, qg, fsp, fg) + model.time_from_embeddings(sm, qg, fsm, fg) - 2 * t
-    lap_g = model.time_from_embeddings(qs, gp, fs, fgp) + model.time_from_embeddings(qs, gm, fs, fgm) - 2 * t
-    return qs.shape[1] * lap_s / (h * h), qs.shape[1] * lap_g / (h * h)
+    d2_s = model.time_from_embeddings(sp, qg, fsp, fg) + model.time_from_embeddings(sm, qg, fsm, fg) - 2 * t
+    d2_g = model.time_from_embeddings(qs, gp, fs, fgp) + model.time_from_embeddings(qs, gm, fs, fgm) - 2 * t
+    return d2_s, d2_g, moved
+
+
+def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
+                   h: float = 1e-2) -> tuple[Tensor, Tensor]:
+    """Unbiased (Hutchinson) finite-difference Laplacians of T in q_s and in q_g: dof * v^T H v
+    along one random unit direction v per sample and end."""
+    d2_s, d2_g, _ = _second_differences(model, qs, qg, fs, fg, t, ctx, h)
+    return qs.shape[1] * d2_s / (h * h), qs.shape[1] * d2_g / (h * h)
 
 
 def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
@@ -149,6 +168,20 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
         ) * ((batch.sg[:, None] * gg + batch.ng) ** 2).sum(-1)
         parts["normal"] = ln
         total = total + cfg.w_normal * ln
+
+    if cfg.semiconcave:
+        if speed is None:
+            raise ValueError("loss.semiconcave needs the speed field (ntrl_loss(..., speed=...))")
+        h = cfg.semiconcave_step
+        d2_s, d2_g, moved = _second_differences(model, batch.qs, batch.qg, fs, fg, t, ctx, h)
+        with torch.no_grad():
+            fast = speed(moved).reshape(4, -1) >= 1.0 - 1e-6
+            fast_s = fast[0] & fast[1] & (batch.ss >= 1.0 - 1e-6)
+            fast_g = fast[2] & fast[3] & (batch.sg >= 1.0 - 1e-6)
+        tol = cfg.semiconcave_tol
+        lsc = (fast_s * torch.relu(d2_s / h - tol) ** 2 + fast_g * torch.relu(d2_g / h - tol) ** 2)
+        parts["semiconcave"] = lsc
+        total = total + cfg.w_semiconcave * lsc
 
     if cfg.causality:
         # a weight, not a target: without the detach the optimiser would just inflate T

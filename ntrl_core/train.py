@@ -81,7 +81,9 @@ class PairDraw:
         """Record the losses (k,) of the pairs ``idx`` (k,) just trained on."""
         if self.score is not None:
             loss = per_pair.detach().float().cpu()
-            self.score[idx.cpu()] = (loss / loss.mean().clamp_min(1e-20)).clamp_min(1e-6)
+            rel = loss / loss.nan_to_num(nan=0.0).mean().clamp_min(1e-20)
+            # a non-finite loss (the step will be rolled back) must not poison the draw weights
+            self.score[idx.cpu()] = rel.nan_to_num(nan=1.0, posinf=1e3).clamp(1e-6, 1e3)
 
 
 def train(

@@ -72,6 +72,51 @@ def test_path_costed_td_is_exact_in_free_space_and_needs_the_speed():
         ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI)
 
 
+class Valley(ScaledEuclid):
+    """T = |q_s - q_g| - 0.5 * max(0, 0.1 - |q_s - p|): free-space distance with a sharp dip
+    (a spurious minimum, a convex kink) of depth 0.05 around p."""
+
+    def __init__(self, p) -> None:
+        super().__init__(1.0)
+        self.p = torch.as_tensor(p, dtype=torch.float64)
+
+    def time_from_embeddings(self, qs, qg, fs, fg):
+        dip = lambda q: 0.5 * torch.relu(0.1 - (q - self.p).norm(dim=-1))  # noqa: E731
+        return (fs - fg).norm(dim=-1) - dip(fs) - dip(fg)
+
+    def time_grad_embed(self, qs, qg, ctx=None):
+        _, gs, gg, fs, fg = super().time_grad_embed(qs, qg)  # (the gradients go unused here)
+        return self.time_from_embeddings(qs, qg, qs, qg), gs, gg, fs, fg
+
+
+def test_semiconcavity_term_spares_the_true_field_and_charges_a_spurious_valley():
+    """L_SC: the free-space distance is semiconcave (D2 <= h^2 / r), so away from its goal
+    nothing is charged; a dip cut into it is a convex kink and is; where S* < 1 nothing is."""
+    g = torch.Generator().manual_seed(1)
+    n = 512
+    qs = torch.rand(n, 2, generator=g, dtype=torch.float64) * 0.8 - 0.4
+    qg = torch.full((n, 2), 0.45, dtype=torch.float64)
+    ones = torch.ones(n, dtype=torch.float64)
+    nrm = torch.nn.functional.normalize(torch.randn(n, 2, generator=g, dtype=torch.float64), dim=-1)
+    far = Batch(qs, qg, ones, ones, nrm, nrm)
+    cfg = LossConfig(eikonal=False, td=False, normal=False, causality=False, semiconcave=True)
+    one = lambda q: torch.ones(len(q), dtype=q.dtype)  # noqa: E731
+    _, logs = ntrl_loss(ScaledEuclid(1.0), far, cfg, LO, HI, speed=one)
+    assert float(logs["semiconcave"]) == 0.0
+    # the dip's bottom p is a cone of slope 0.5 (its rim is a ridge, concave): D2 / h = 1 at p,
+    # above the 0.3 tolerance
+    near_p = Batch(torch.tensor([[0.0, 0.0]], dtype=torch.float64).expand(n, 2).contiguous(), qg,
+                   ones, ones, nrm, nrm)
+    torch.manual_seed(0)
+    _, logs = ntrl_loss(Valley([0.0, 0.0]), near_p, cfg, LO, HI, speed=one)
+    assert float(logs["semiconcave"]) > 1e-3
+    slow = lambda q: torch.full((len(q),), 0.5, dtype=q.dtype)  # noqa: E731
+    _, logs = ntrl_loss(Valley([0.0, 0.0]), near_p, cfg, LO, HI, speed=slow)
+    assert float(logs["semiconcave"]) == 0.0
+    with pytest.raises(ValueError, match="speed"):
+        ntrl_loss(ScaledEuclid(1.0), far, cfg, LO, HI)
+
+
 def test_path_costed_td_step_pays_for_a_wall_thinner_than_the_step():
     # a slab 0.004 < x < 0.016 at speed 0.01, free space (speed 1) elsewhere; a step of 0.02
     # from x = 0 across it: the demo's cost sees only the start's speed
@@ -449,6 +494,8 @@ def test_priority_draws_favour_the_pairs_with_the_largest_last_loss():
     # scores are relative to the batch's mean, so a later batch of smaller losses compares alike
     d.update(idx[:10], torch.full((10,), 1e-3))
     assert torch.allclose(d.score[:10], torch.ones(10))
+    d.update(idx[:3], torch.tensor([float("nan"), float("inf"), 1.0]))  # a bad step's losses
+    assert torch.isfinite(d.score).all() and len(d.draw(100)) == 100
 
 
 def test_priority_training_runs_and_records_each_drawn_pairs_loss(tmp_path, monkeypatch):

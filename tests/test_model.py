@@ -234,15 +234,22 @@ def test_multi_scale_fourier_features_draw_their_high_share_at_the_high_scale():
     assert float(two[:, 30:].abs().max()) <= 2 * math.pi * 8.0 * 2.0
 
 
+GRID = {"grid_levels": 3, "grid_min_res": 3, "grid_max_res": 12, "grid_table_size": 100}
+
+
 @pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64}),
-                                    (2, {"sigma_high": 6.0})])
+                                    (2, {"sigma_high": 6.0}), (2, GRID), (3, GRID)])
 def test_the_numpy_copy_matches_the_torch_model(dof, kw):
     """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
-    time and floored gradient as torch, in float32."""
+    time and floored gradient as torch, in float32 (grid features too, dense and hashed)."""
     from ntrl_core.model.numpy_field import NumpyField
     from ntrl_core.model.timefield import field_time_and_grad
 
     m = TimeField(dof, ModelConfig(**{**SMALL, **kw, "blocks": 2}))
+    if m.grid is not None:
+        with torch.no_grad():  # tables start near zero; give them values the test can see
+            for p in m.grid.tables:
+                p.uniform_(-0.5, 0.5)
     nf = NumpyField.of(m)
     gen = torch.Generator().manual_seed(0)
     x, g = torch.rand(7, dof, generator=gen) - 0.5, torch.rand(7, dof, generator=gen) - 0.5
@@ -392,6 +399,3 @@ def test_a_grid_cell_moves_the_field_only_where_it_is_read():
         after = m.embed(q)
     moved = (after - before).abs().amax(-1)
     assert moved[0] > 1e-3 and float(moved[1:].max()) == 0.0
-    from ntrl_core.model.numpy_field import NumpyField
-
-    assert NumpyField.of(m.float()) is None  # the planners' numpy copy does not mirror grids

@@ -6,9 +6,10 @@ a tangent pass than computing them. The same float32 arithmetic in numpy is 2.5-
 there (docs/RESULTS.md 2g); on large batches torch is as fast or faster, so FieldCostToGo uses
 this copy only below a size limit.
 
-The copy covers metric models without a point-cloud encoder or grid features whose metric has a closed-form
-gradient (L1-of-L-infinity, Euclidean): ``NumpyField.of(model)`` gives None for the others. It
-holds the weights as they were when it was made; ``stale(model)`` says when they changed.
+The copy covers metric models (grid features included) without a point-cloud encoder whose
+metric has a closed-form gradient (L1-of-L-infinity, Euclidean): ``NumpyField.of(model)``
+gives None for the others. It holds the weights as they were when it was made;
+``stale(model)`` says when they changed.
 
 Its matrix products run on one BLAS thread: numpy's OpenBLAS would otherwise spread the 64-point
 products over both cores, where its spinning threads and torch's fight over the same cores
@@ -26,6 +27,7 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 from torch import nn
 
+from .grid import _PRIMES
 from .metrics import Euclidean, L1LInf
 
 if TYPE_CHECKING:
@@ -58,6 +60,7 @@ class NumpyField:
         self.version = _weights_version(model)
         self.dof = model.dof
         self.B = model.fourier.B.detach().cpu().float().numpy().copy()  # (dof, n_freq)
+        self.grid = None if model.grid is None else _Grid(model.grid)
         self.gate_u, self.gate_v = _linear(tr.gate_u), _linear(tr.gate_v)
         self.inp = None if isinstance(tr.inp, nn.Identity) else _linear(tr.inp)
         self.layers = [[_linear(lin) for lin in block] for block in tr.layers]
@@ -77,7 +80,7 @@ class NumpyField:
     @classmethod
     def of(cls, model: TimeField) -> NumpyField | None:
         """The copy, or None where it does not apply (other kinds, metrics or a cloud encoder)."""
-        if (model.cfg.kind != "metric" or model.attention is not None or model.grid is not None
+        if (model.cfg.kind != "metric" or model.attention is not None
                 or type(model.metric) not in (L1LInf, Euclidean)):
             return None
         return cls(model)
@@ -114,6 +117,8 @@ class NumpyField:
     def _embed(self, q: np.ndarray) -> np.ndarray:
         z = q.astype(np.float32, copy=False) @ self.B
         x = np.concatenate([np.sin(z), np.cos(z)], axis=-1)
+        if self.grid is not None:
+            x = np.concatenate([x, self.grid.features(q)[0]], axis=-1)
         u = np.sin(x @ self.gate_u[0] + self.gate_u[1])
         v = np.sin(x @ self.gate_v[0] + self.gate_v[1])
         d = u - v
@@ -135,6 +140,9 @@ class NumpyField:
         h[:, 0, : z.shape[1]], h[:, 0, z.shape[1]:] = s, c
         h[:, 1:, : z.shape[1]] = c[:, None] * self.B
         h[:, 1:, z.shape[1]:] = -s[:, None] * self.B
+        if self.grid is not None:
+            gv, gt = self.grid.features(q, tangent=True)
+            h = np.concatenate([h, np.concatenate([gv[:, None], gt], axis=1)], axis=-1)
         u = _sine_stacked(h, self.gate_u)
         v = _sine_stacked(h, self.gate_v)
         d = u - v
@@ -194,6 +202,45 @@ class NumpyField:
             t = np.where(below, floor * nq, t)
             g = np.where(below[:, None], floor * dq / np.maximum(nq, 1e-12)[:, None], g)
         return t.astype(np.float32, copy=False), g.astype(np.float32, copy=False)
+
+
+class _Grid:
+    """model/grid.py's GridFeatures in numpy float32, with q-tangents."""
+
+    def __init__(self, grid) -> None:
+        self.res, self.sizes, self.hashed, self.dof = list(grid.res), list(grid.sizes), list(grid.hashed), grid.dof
+        self.tables = [t.detach().cpu().float().numpy().copy() for t in grid.tables]
+        self.corners = grid.corners.cpu().numpy()  # (2^dof, dof) int
+        self.primes = np.array(_PRIMES[: grid.dof], dtype=np.int64)
+
+    def features(self, q: np.ndarray, tangent: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """q: (n, dof) -> (features (n, L F), d features / d q (n, dof, L F) or None)."""
+        q = q.astype(np.float32, copy=False)
+        c = self.corners.astype(np.float32)[None]  # (1, C, dof)
+        outs, tans = [], []
+        for r, size, hashed, table in zip(self.res, self.sizes, self.hashed, self.tables, strict=True):
+            raw = (q + 0.5) * r
+            pos = np.clip(raw, 0.0, float(r))
+            base = np.minimum(np.floor(pos), r - 1)
+            w = pos - base
+            cell = base.astype(np.int64)[:, None, :] + self.corners[None]  # (n, C, dof)
+            if hashed:
+                idx = cell[..., 0] * self.primes[0]
+                for d in range(1, self.dof):
+                    idx = idx ^ (cell[..., d] * self.primes[d])
+                idx %= size
+            else:
+                idx = cell[..., 0]
+                for d in range(1, self.dof):
+                    idx = idx * (r + 1) + cell[..., d]
+            vals = table[idx]  # (n, C, F)
+            fac = c * w[:, None] + (1 - c) * (1 - w[:, None])  # (n, C, dof)
+            outs.append(np.einsum("nc,ncf->nf", fac.prod(-1), vals))
+            if tangent:
+                dfac = (2 * c - 1) * (r * ((raw > 0) & (raw < r)).astype(np.float32))[:, None, :]
+                dw = np.stack([dfac[..., d] * np.delete(fac, d, axis=-1).prod(-1) for d in range(self.dof)], axis=1)
+                tans.append(np.einsum("ndc,ncf->ndf", dw, vals))
+        return np.concatenate(outs, -1), (np.concatenate(tans, -1) if tangent else None)
 
 
 def _group_major(f: np.ndarray, groups: int, size: int) -> np.ndarray:

@@ -35,7 +35,7 @@ class ModelConfig:
     high_share: float = 0.25
     #: > 0: learned multi-resolution grid features (model/grid.py) beside the Fourier features,
     #: grid_levels tables from grid_min_res to grid_max_res cells a side, grid_features each;
-    #: 0: Fourier features only, the paper's. Planners then run the torch model (no numpy copy)
+    #: 0: Fourier features only, the paper's. The planners' numpy copy mirrors them too
     grid_levels: int = 0
     grid_features: int = 2
     grid_min_res: int = 16
