@@ -44,11 +44,11 @@ def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarr
                                                      "rel_error_same_pde", "spurious_minima")}
     for goal in np.atleast_2d(goals):
         t = field_on_grid(model, robot, goal, n, ctx)
-        reached = np.isfinite(fmm_travel_time(robot, speed, goal, n, through_obstacles=False).T)
-        errs["spurious_minima"].append(spurious_minima(t, reached, robot, goal))
         for suffix, through in (("", False), ("_same_pde", True)):
             ref = fmm_travel_time(robot, speed, goal, n, through_obstacles=through).T
             ok = np.isfinite(ref)
+            if not through:  # among the cells a path reaches
+                errs["spurious_minima"].append(spurious_minima(t, ok, robot, goal))
             if ref_grid:
                 ref = _resample(fmm_travel_time(robot, speed, goal, ref_grid, through_obstacles=through).T,
                                 robot, ref_grid, n)

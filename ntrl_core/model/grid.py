@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 # Instant-NGP's spatial-hash primes, one per axis (the first is 1)
-_PRIMES = (1, 2654435761, 805459861, 3674653429, 2097192037, 1434869437, 2165219737)
+HASH_PRIMES = (1, 2654435761, 805459861, 3674653429, 2097192037, 1434869437, 2165219737)
 
 
 class GridFeatures(nn.Module):
@@ -25,8 +25,8 @@ class GridFeatures(nn.Module):
     def __init__(self, dof: int, levels: int = 8, features: int = 2, min_res: int = 16, max_res: int = 256,
                  table_size: int = 2 ** 18, init_scale: float = 1e-4, seed: int = 0) -> None:
         super().__init__()
-        if dof > len(_PRIMES):
-            raise ValueError(f"grid features support up to {len(_PRIMES)} dimensions, got {dof}")
+        if dof > len(HASH_PRIMES):
+            raise ValueError(f"grid features support up to {len(HASH_PRIMES)} dimensions, got {dof}")
         if levels < 1 or features < 1 or min_res < 1 or max_res < min_res:
             raise ValueError("grid features need levels, features >= 1 and 1 <= min_res <= max_res")
         self.dof, self.levels, self.features = dof, levels, features
@@ -50,9 +50,9 @@ class GridFeatures(nn.Module):
             for d in range(1, self.dof):
                 idx = idx * r1 + cell[..., d]
             return idx
-        h = cell[..., 0] * _PRIMES[0]
+        h = cell[..., 0] * HASH_PRIMES[0]
         for d in range(1, self.dof):
-            h = h ^ (cell[..., d] * _PRIMES[d])
+            h = h ^ (cell[..., d] * HASH_PRIMES[d])
         return h % self.sizes[level]
 
     def _level(self, q: Tensor, level: int, tangent: bool) -> tuple[Tensor, Tensor | None]:

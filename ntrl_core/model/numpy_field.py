@@ -27,7 +27,7 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 from torch import nn
 
-from .grid import _PRIMES
+from .grid import HASH_PRIMES
 from .metrics import Euclidean, L1LInf
 
 if TYPE_CHECKING:
@@ -211,7 +211,7 @@ class _Grid:
         self.res, self.sizes, self.hashed, self.dof = list(grid.res), list(grid.sizes), list(grid.hashed), grid.dof
         self.tables = [t.detach().cpu().float().numpy().copy() for t in grid.tables]
         self.corners = grid.corners.cpu().numpy()  # (2^dof, dof) int
-        self.primes = np.array(_PRIMES[: grid.dof], dtype=np.int64)
+        self.primes = np.array(HASH_PRIMES[: grid.dof], dtype=np.int64)
 
     def features(self, q: np.ndarray, tangent: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """q: (n, dof) -> (features (n, L F), d features / d q (n, dof, L F) or None)."""
