@@ -73,8 +73,8 @@ def test_path_costed_td_is_exact_in_free_space_and_needs_the_speed():
 
 
 class Valley(ScaledEuclid):
-    """T = |q_s - q_g| - 0.5 * max(0, 0.1 - |q_s - p|): free-space distance with a sharp dip
-    (a spurious minimum, a convex kink) of depth 0.05 around p."""
+    """T = |q_s - q_g| - dip(q_s) - dip(q_g), dip(q) = 0.5 max(0, 0.1 - |q - p|): free-space
+    distance with a sharp dip (a spurious minimum, a convex kink) of depth 0.05 around p."""
 
     def __init__(self, p) -> None:
         super().__init__(1.0)

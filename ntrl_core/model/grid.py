@@ -3,9 +3,11 @@
 
 Fourier features are global: every weight moves the field everywhere, so lowering T in one
 dead-end branch of a maze disturbs all the others. A grid cell's entries move the field only
-within that cell, which lets a field put neighbouring branches at very different levels and
-step across a thin wall. Levels whose dense table would exceed ``table_size`` entries are
-hashed into that many, as Instant-NGP does (dof >= 3 at fine resolutions).
+within that cell. Measured in the mazes, that freedom went the wrong way: the loss fell fastest
+while the error rose, with more spurious minima than any other model. With loss.viscosity
+1e-3 they were better than the default on the braided maze_c and worse on maze_a
+(docs/RESULTS.md 3l), so ``model.grid_levels`` is off by default. Levels whose dense table would exceed ``table_size``
+entries are hashed into that many, as Instant-NGP does (dof >= 3 at fine resolutions).
 """
 from __future__ import annotations
 
