@@ -69,12 +69,15 @@ class LossConfig:
 
 
 def _second_differences(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
-                        h: float) -> tuple[Tensor, Tensor, Tensor]:
+                        h: float, memo: dict | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Central second differences of T along one random unit direction per sample and end:
     -> (D2 in q_s (B,), D2 in q_g (B,), the four shifted ends (4B, dof): q_s + h v, q_s - h v,
     q_g + h v', q_g - h v'). D2 = T(q + h v) + T(q - h v) - 2 T(q). fs, fg, t: the batch's
     embeddings and T, reused: only the four shifted ends are embedded (4B points, where
-    evaluating T at each shifted pair took 12B)."""
+    evaluating T at each shifted pair took 12B). memo: one loss evaluation's results by h, so
+    that the viscosity and semiconcavity terms at the same step embed the shifted ends once."""
+    if memo is not None and h in memo:
+        return memo[h]
     vs = torch.randn_like(qs)
     vs = vs / vs.norm(dim=-1, keepdim=True)
     vg = torch.randn_like(qg)
@@ -85,14 +88,16 @@ def _second_differences(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg
     fsp, fsm, fgp, fgm = f.split(qs.shape[0])
     d2_s = model.time_from_embeddings(sp, qg, fsp, fg) + model.time_from_embeddings(sm, qg, fsm, fg) - 2 * t
     d2_g = model.time_from_embeddings(qs, gp, fs, fgp) + model.time_from_embeddings(qs, gm, fs, fgm) - 2 * t
+    if memo is not None:
+        memo[h] = (d2_s, d2_g, moved)
     return d2_s, d2_g, moved
 
 
 def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
-                   h: float = 1e-2) -> tuple[Tensor, Tensor]:
+                   h: float = 1e-2, memo: dict | None = None) -> tuple[Tensor, Tensor]:
     """Unbiased (Hutchinson) finite-difference Laplacians of T in q_s and in q_g: dof * v^T H v
     along one random unit direction v per sample and end."""
-    d2_s, d2_g, _ = _second_differences(model, qs, qg, fs, fg, t, ctx, h)
+    d2_s, d2_g, _ = _second_differences(model, qs, qg, fs, fg, t, ctx, h, memo)
     return qs.shape[1] * d2_s / (h * h), qs.shape[1] * d2_g / (h * h)
 
 
@@ -131,10 +136,11 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
     total = zero
     parts: dict[str, Tensor] = {}
     ngs, ngg = gs.norm(dim=-1), gg.norm(dim=-1)
+    second: dict = {}  # second differences by step, shared by the viscosity and semiconcavity terms
 
     if cfg.eikonal:
         if cfg.viscosity > 0:
-            lap_s, lap_g = _laplacians_fd(model, batch.qs, batch.qg, fs, fg, t, ctx)
+            lap_s, lap_g = _laplacians_fd(model, batch.qs, batch.qg, fs, fg, t, ctx, memo=second)
             es = (batch.ss * (ngs - cfg.viscosity * lap_s)).clamp_min(1e-8)
             eg = (batch.sg * (ngg - cfg.viscosity * lap_g)).clamp_min(1e-8)
         else:
@@ -173,7 +179,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
         if speed is None:
             raise ValueError("loss.semiconcave needs the speed field (ntrl_loss(..., speed=...))")
         h = cfg.semiconcave_step
-        d2_s, d2_g, moved = _second_differences(model, batch.qs, batch.qg, fs, fg, t, ctx, h)
+        d2_s, d2_g, moved = _second_differences(model, batch.qs, batch.qg, fs, fg, t, ctx, h, second)
         with torch.no_grad():
             fast = speed(moved).reshape(4, -1) >= 1.0 - 1e-6
             fast_s = fast[0] & fast[1] & (batch.ss >= 1.0 - 1e-6)

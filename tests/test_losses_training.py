@@ -117,6 +117,23 @@ def test_semiconcavity_term_spares_the_true_field_and_charges_a_spurious_valley(
         ntrl_loss(ScaledEuclid(1.0), far, cfg, LO, HI)
 
 
+def test_viscosity_and_semiconcavity_at_one_step_embed_the_shifted_ends_once():
+    calls = []
+
+    class Counting(ScaledEuclid):
+        def embed(self, q, ctx=None):
+            calls.append(len(q))
+            return q
+
+    one = lambda q: torch.ones(len(q), dtype=q.dtype)  # noqa: E731
+    batch = _free_batch(n=64)
+    for steps, embeds in ((0.01, [256]), (0.02, [256, 256])):  # the Laplacian's step is 0.01
+        calls.clear()
+        cfg = LossConfig(td=False, normal=False, viscosity=1e-3, semiconcave=True, semiconcave_step=steps)
+        _, logs = ntrl_loss(Counting(1.0), batch, cfg, LO, HI, speed=one)
+        assert calls == embeds and torch.isfinite(logs["eikonal"]) and torch.isfinite(logs["semiconcave"])
+
+
 def test_path_costed_td_step_pays_for_a_wall_thinner_than_the_step():
     # a slab 0.004 < x < 0.016 at speed 0.01, free space (speed 1) elsewhere; a step of 0.02
     # from x = 0 across it: the demo's cost sees only the start's speed
