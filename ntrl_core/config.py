@@ -62,6 +62,12 @@ class TrainConfig:
     priority: float = 0.0
     #: with priority > 0, this share of every batch is still drawn uniformly, so every pair is seen
     priority_uniform: float = 0.5
+    #: continuation in the wall speed: the loss sees max(S*, floor), the floor falling
+    #: geometrically from wall_speed_start to S*'s own minimum over the first wall_speed_until
+    #: share of the epochs, then S* itself. At floor 1 the field is Euclidean and easy; lowering
+    #: the floor moves the PDE, and its solution, continuously to the scene's. None = off
+    wall_speed_start: float | None = None
+    wall_speed_until: float = 0.5
 
 
 @dataclass
@@ -130,6 +136,9 @@ class RunConfig:
         if not (t.priority >= 0 and 0 <= t.priority_uniform <= 1):
             raise ConfigError(f"train.priority must be >= 0 and train.priority_uniform in [0, 1]; got "
                               f"{t.priority!r}, {t.priority_uniform!r}")
+        if t.wall_speed_start is not None and not (0 < t.wall_speed_start <= 1 and 0 < t.wall_speed_until <= 1):
+            raise ConfigError(f"train.wall_speed_start must be in (0, 1] (or null) and train.wall_speed_until "
+                              f"in (0, 1]; got {t.wall_speed_start!r}, {t.wall_speed_until!r}")
 
     @classmethod
     def from_yaml(cls, path: str | Path, base: RunConfig | None = None) -> RunConfig:

@@ -43,6 +43,28 @@ def param_groups(model: TimeField, weight_decay: float) -> list[dict]:
     return groups
 
 
+def speed_floor(frac: float, start: float | None, final: float, until: float) -> float:
+    """The wall-speed continuation's floor at fraction ``frac`` of the run (0 = no floor):
+    geometric from ``start`` to ``final`` (S*'s own minimum) over the first ``until`` share."""
+    if start is None or frac >= until or start <= final:
+        return 0.0
+    return start * (final / start) ** (frac / until)
+
+
+class FlooredSpeed:
+    """S* raised to at least ``floor``: q (B, dof) -> (B,)."""
+
+    def __init__(self, speed: Callable, floor: float) -> None:
+        self.speed, self.floor = speed, floor
+
+    def __call__(self, q: torch.Tensor) -> torch.Tensor:
+        return self.speed(q).clamp_min(self.floor)
+
+
+def _floored(batch: Batch, floor: float) -> Batch:
+    return Batch(batch.qs, batch.qg, batch.ss.clamp_min(floor), batch.sg.clamp_min(floor), batch.ns, batch.ng)
+
+
 def _as_list(x) -> list:
     return list(x) if isinstance(x, (list, tuple)) else [x]
 
@@ -124,6 +146,8 @@ def train(
         speeds = _as_list(speed)
     if len(speeds) != len(robots):
         raise ValueError("train: one speed field per scene")
+    if tc.wall_speed_start is not None and not all(hasattr(sp, "s_min") for sp in speeds):
+        raise ValueError("train.wall_speed_start needs speed fields that know their minimum (SpeedField.s_min)")
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=tc.lr)
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
@@ -163,20 +187,23 @@ def train(
     try:
         for epoch in bar:
             model.train()
+            # progress through the run: by epochs, or by the time budget if that ends it first
+            frac = (epoch - 1) / max(tc.epochs - 1, 1)
+            if tc.time_budget_s:
+                frac = max(frac, (time.perf_counter() - t0) / tc.time_budget_s)
             if tc.lr_schedule == "cosine":
-                # progress through the run: by epochs, or by the time budget if that ends it first
-                frac = (epoch - 1) / max(tc.epochs - 1, 1)
-                if tc.time_budget_s:
-                    frac = max(frac, (time.perf_counter() - t0) / tc.time_budget_s)
                 scale = cosine_scale(frac, tc.lr_final_ratio)
                 for group in opt.param_groups:
                     group["lr"] = tc.lr * scale
+            floors = [speed_floor(frac, tc.wall_speed_start, sp.s_min, tc.wall_speed_until) for sp in speeds]
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
                 loss, parts = 0.0, {}
-                for data, draw, (lower, upper), cl, sp in zip(datas, draws, bounds, clouds, speeds):
+                for data, draw, (lower, upper), cl, sp, fl in zip(datas, draws, bounds, clouds, speeds, floors):
                     idx = draw.draw(per_scene)
                     batch = data.rows(idx.to(device))
+                    if fl > 0:
+                        batch, sp = _floored(batch, fl), FlooredSpeed(sp, fl)
                     ctx = model.encode_cloud(cl) if cl is not None else None
                     s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp)
                     if "per_pair" in s_parts:
@@ -205,6 +232,7 @@ def train(
                 history.append((epoch_loss, copy.deepcopy(model.state_dict()), copy.deepcopy(opt.state_dict())))
             prev_loss = epoch_loss
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
+                   **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
             out_of_time = tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s
             last = epoch == tc.epochs or out_of_time

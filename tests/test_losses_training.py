@@ -332,7 +332,9 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("train: {priority: -1}", "priority"),
                                          ("train: {priority: 1, priority_uniform: 2}", "priority"),
                                          ("model: {grid_levels: 4, grid_min_res: 64, grid_max_res: 16}", "grid"),
-                                         ("model: {grid_levels: -2}", "grid_levels")])
+                                         ("model: {grid_levels: -2}", "grid_levels"),
+                                         ("train: {wall_speed_start: 0}", "wall_speed"),
+                                         ("train: {wall_speed_start: 0.5, wall_speed_until: 1.5}", "wall_speed")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
@@ -549,3 +551,46 @@ def test_grid_tables_train_without_weight_decay():
     assert {id(p) for p in groups[1]["params"]} == {id(p) for p in m.grid.parameters()}
     assert sum(len(g["params"]) for g in groups) == len(list(m.parameters()))
     assert len(param_groups(TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16)), 0.1)) == 1
+
+
+def test_wall_speed_floor_falls_geometrically_to_the_scenes_own_minimum_then_stops():
+    from ntrl_core.train import speed_floor
+
+    assert speed_floor(0.3, None, 0.01, 0.5) == 0.0
+    floors = [speed_floor(f, 1.0, 0.01, 0.5) for f in np.linspace(0, 0.5, 11)[:-1]]
+    assert floors[0] == 1.0 and all(a > b for a, b in zip(floors, floors[1:]))
+    assert np.isclose(speed_floor(0.25, 1.0, 0.01, 0.5), 0.1)  # halfway in log speed
+    assert np.isclose(speed_floor(0.5 - 1e-9, 1.0, 0.01, 0.5), 0.01)  # meets S*'s clip: no jump
+    assert speed_floor(0.5, 1.0, 0.01, 0.5) == 0.0 and speed_floor(0.9, 1.0, 0.01, 0.5) == 0.0
+
+
+def test_wall_speed_continuation_trains_on_the_raised_speed_then_the_scenes(tmp_path, monkeypatch):
+    import ntrl_core.train as train_mod
+    from ntrl_core.scene.boxes import Boxes
+
+    seen = []
+    real = train_mod.ntrl_loss
+
+    def spy(model, batch, cfg, lower, upper, ctx=None, speed=None, *a, **k):
+        probe = torch.tensor([[0.5, 0.5], [0.2, 0.2]])  # inside the box, and clear of it
+        seen.append((float(batch.ss.min()), float(batch.sg.min()), speed(probe).tolist()))
+        return real(model, batch, cfg, lower, upper, ctx, speed, *a, **k)
+
+    monkeypatch.setattr(train_mod, "ntrl_loss", spy)
+    scene = Scene(2, [0, 0], [1, 1], [Boxes(np.array([[0.5, 0.5]]), np.array([[0.2, 0.6]]))])
+    robot = PointRobot(scene)
+    speed = SpeedField(robot, SpeedConfig(), "generic")
+    samples = make_samples(robot, speed, SampleConfig(n_pairs=2000, cache_dir=str(tmp_path)))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.loss.td_cost = "path"
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 256, 1
+    cfg.train.wall_speed_start, cfg.train.wall_speed_until = 1.0, 0.5
+    _, records = train(robot, samples, cfg, progress=False, speed=speed)
+    floors = [r["wall_speed_floor"] for r in records]
+    assert floors[0] == 1.0 and floors[1] == pytest.approx(speed.s_min ** 0.5) and floors[2:] == [0.0] * 3
+    # epoch 1: free space everywhere, in the batch and along the TD steps
+    assert seen[0][0] == 1.0 and seen[0][1] == 1.0 and seen[0][2] == [1.0, 1.0]
+    assert seen[1][2][0] == pytest.approx(speed.s_min ** 0.5)
+    # after the continuation: the scene's own speed, slow inside the box
+    assert seen[-1][2] == pytest.approx([speed.s_min, 1.0]) and min(seen[-1][:2]) < 0.5
