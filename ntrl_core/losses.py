@@ -66,6 +66,16 @@ class LossConfig:
     semiconcave_step: float = 0.01
     #: the normal term's weight is (normal_offset - S*): 1.001 in the demo, so it never vanishes
     normal_offset: float = 1.001
+    #: L_R, an n-step TD along the current policy (0 = off): from each end of the first
+    #: rollout_share of the batch, rollout_steps steps of rollout_step (None: td_step) down
+    #: -grad T, each costed as the TD step is (td_cost), stopping before the other end; the
+    #: target is the summed cost plus T at the last state, detached. In a spurious valley the
+    #: rollout stalls while its cost grows, so the term lifts T wherever its descent reaches a
+    #: valley within the horizon; a region's level is tied to states n steps away, not one
+    rollout_steps: int = 0
+    rollout_step: float | None = None
+    rollout_share: float = 0.25
+    w_rollout: float = 3e-3
 
 
 def _second_differences(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
@@ -101,10 +111,13 @@ def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Ten
     return qs.shape[1] * d2_s / (h * h), qs.shape[1] * d2_g / (h * h)
 
 
-def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
-               speed: Callable[[Tensor], Tensor] | None) -> Tensor:
-    """Travel time of the TD step q -> q1 (B, dof), where S*(q) = s0 (B,). -> (B,)."""
+def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float | Tensor, cfg: LossConfig,
+               speed: Callable[[Tensor], Tensor] | None, with_end_speed: bool = False) -> Tensor:
+    """Travel time of the TD step q -> q1 (B, dof) of length h (a float, or (B,)), where
+    S*(q) = s0 (B,). -> (B,); with_end_speed: (cost (B,), S*(q1) (B,))."""
     if cfg.td_cost == "start":
+        if with_end_speed:
+            return h / s0, speed(q1)
         return h / s0
     if cfg.td_cost != "path":
         raise ValueError(f"loss.td_cost must be 'start' or 'path', got {cfg.td_cost!r}")
@@ -115,7 +128,53 @@ def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float, cfg: LossConfig,
     pts = q[None] + t[:, None, None] * (q1 - q)[None]  # (n - 1, B, dof)
     inv = 1.0 / speed(pts.reshape(-1, q.shape[-1])).reshape(n - 1, -1)
     # the trapezoid rule over the n points, the first of them 1 / s0
-    return h * (0.5 / s0 + inv[:-1].sum(0) + 0.5 * inv[-1]) / (n - 1)
+    cost = h * (0.5 / s0 + inv[:-1].sum(0) + 0.5 * inv[-1]) / (n - 1)
+    return (cost, 1.0 / inv[-1]) if with_end_speed else cost
+
+
+def _time_grad_at(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor, ctx, end: str
+                  ) -> tuple[Tensor, Tensor]:
+    """T and its gradient w.r.t. one moving end q (B, dof), the other end's embedding f_other
+    given: end "s" -> (T(q, other), dT/dq), "g" -> (T(other, q), dT/dq). Both (B,), (B, dof)."""
+    metric = getattr(model, "metric", None)
+    if metric is not None and hasattr(metric, "analytic_grad") and not model.cfg.euclidean_prior:
+        f, tf = model.embed_tangent(q, ctx)
+        if end == "s":
+            t, g, _ = metric.analytic_grad(f, f_other)
+        else:
+            t, _, g = metric.analytic_grad(f_other, f)
+        return t, torch.einsum("bkf,bf->bk", tf, g)
+    if end == "s":
+        t, g, _, _, _ = model.time_grad_embed(q, other, ctx)
+    else:
+        t, _, g, _, _ = model.time_grad_embed(other, q, ctx)
+    return t.detach(), g.detach()
+
+
+def _rollout_target(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor, t0: Tensor, g0: Tensor,
+                    s0: Tensor, end: str, cfg: LossConfig, lower: Tensor, upper: Tensor, ctx,
+                    speed: Callable[[Tensor], Tensor] | None) -> Tensor:
+    """The n-step TD target (B,) from the moving end q (B, dof), where T = t0, its gradient g0
+    and S* = s0 are known: summed step costs down -grad T plus T at the last state."""
+    h = cfg.rollout_step if cfg.rollout_step is not None else cfg.td_step
+    acc = torch.zeros_like(t0)
+    active = torch.ones_like(t0, dtype=torch.bool)
+    t, g, s = t0, g0, s0
+    for k in range(cfg.rollout_steps):
+        if k > 0:
+            t, g = _time_grad_at(model, q, other, f_other, ctx, end)
+        q1 = torch.clamp(q - h * g / g.norm(dim=-1, keepdim=True).clamp_min(1e-8), lower, upper)
+        # the step's own length: a step clamped at the bounds is shorter than h
+        cost, s1 = _step_cost(q, q1, s, (q1 - q).norm(dim=-1), cfg, speed, with_end_speed=True)
+        # stop before the other end: a step that would overshoot it teaches nothing sound
+        active = active & (t > cost)
+        acc = acc + torch.where(active, cost, torch.zeros_like(cost))
+        q = torch.where(active[:, None], q1, q)
+        s = torch.where(active, s1, s)
+    f = model.embed(q, ctx)
+    t_end = model.time_from_embeddings(q, other, f, f_other) if end == "s" else \
+        model.time_from_embeddings(other, q, f_other, f)
+    return acc + t_end
 
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
@@ -167,6 +226,21 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
         ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2
         parts["td"] = ltd
         total = total + cfg.w_td * ltd
+
+    if cfg.rollout_steps > 0:
+        if speed is None:
+            raise ValueError("loss.rollout_steps needs the speed field (ntrl_loss(..., speed=...))")
+        m = max(1, int(round(cfg.rollout_share * t.shape[0])))
+        with torch.no_grad():
+            fs_, fg_ = fs[:m].detach(), fg[:m].detach()
+            t_, qs_, qg_ = t[:m].detach(), batch.qs[:m], batch.qg[:m]
+            tgt_s = _rollout_target(model, qs_, qg_, fg_, t_, gs[:m].detach(), batch.ss[:m], "s", cfg,
+                                    lower, upper, ctx, speed)
+            tgt_g = _rollout_target(model, qg_, qs_, fs_, t_, gg[:m].detach(), batch.sg[:m], "g", cfg,
+                                    lower, upper, ctx, speed)
+        lr = torch.cat([(t[:m] - tgt_s) ** 2 + (t[:m] - tgt_g) ** 2, zero[m:]])
+        parts["rollout"] = lr[:m]
+        total = total + cfg.w_rollout * lr
 
     if cfg.normal:
         ln = (cfg.normal_offset - batch.ss) * ((batch.ss[:, None] * gs + batch.ns) ** 2).sum(-1) + (

@@ -55,6 +55,52 @@ def test_exact_free_space_field_has_zero_eikonal_and_td_loss():
     assert float(logs["td"]) < 1e-12
 
 
+class Trench:
+    """A stand-in field T = |(q_s - q_g) . e_x - 0.3| + 0.5: |grad T| = 1 everywhere but on a
+    spurious valley (a convex kink at T = 0.5) that runs across the box away from the goal."""
+
+    def embed(self, q, ctx=None):
+        return q
+
+    def time_from_embeddings(self, qs, qg, fs, fg):
+        return ((fs - fg)[:, 0] - 0.3).abs() + 0.5
+
+    def time_grad_embed(self, qs, qg, ctx=None):
+        u = (qs - qg)[:, 0] - 0.3
+        gs = torch.zeros_like(qs)
+        gs[:, 0] = torch.sign(u)
+        return u.abs() + 0.5, gs, -gs, qs, qg
+
+
+def _ones(q):
+    return torch.ones(q.shape[0], dtype=q.dtype)
+
+
+def test_rollout_td_is_exact_in_free_space_and_needs_the_speed():
+    cfg = LossConfig(eikonal=False, td=False, normal=False, causality=False, td_cost="path",
+                     rollout_steps=8, rollout_share=1.0)
+    _, logs = ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI, speed=_ones)
+    assert float(logs["rollout"]) < 1e-12
+    _, logs = ntrl_loss(ScaledEuclid(2.0), _free_batch(), cfg, LO, HI, speed=_ones)
+    assert float(logs["rollout"]) > 0.01  # T = 2|d| falls twice as fast as time passes
+    with pytest.raises(ValueError, match="speed"):
+        ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI)
+
+
+def test_rollout_td_sees_a_spurious_valley_from_farther_than_the_one_step_td():
+    batch = _free_batch(n=2000)
+    gap = ((batch.qs - batch.qg)[:, 0] - 0.3).abs()  # distance of the start from the valley
+    common = dict(eikonal=False, normal=False, causality=False, td_cost="path")
+    _, one = ntrl_loss(Trench(), batch, LossConfig(td=True, **common), LO, HI, speed=_ones, per_pair=True)
+    _, n = ntrl_loss(Trench(), batch, LossConfig(td=False, rollout_steps=10, rollout_share=1.0, **common),
+                     LO, HI, speed=_ones, per_pair=True)
+    band = (gap > 0.05) & (gap < 0.15)  # beyond one TD step (0.02) of the valley, within ten
+    far = gap > 0.25
+    assert float(one["per_pair"][band].max()) < 1e-12  # one step never crosses the kink
+    # ten steps reach the valley, cross it and stall there while their cost grows: T looks too low
+    assert float(n["per_pair"][band].min()) > 1e-3 * 0.02**2 and float(n["per_pair"][far].max()) < 1e-12
+
+
 def test_wrong_speed_is_penalised_by_eikonal_and_td():
     _, logs = ntrl_loss(ScaledEuclid(2.0), _free_batch(), LossConfig(normal=False), LO, HI)
     # sqrt(S* |grad T|) = sqrt(2): (sqrt 2 - 1)^2 at both ends
@@ -334,6 +380,8 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("model: {grid_levels: 4, grid_min_res: 64, grid_max_res: 16}", "grid"),
                                          ("model: {grid_levels: -2}", "grid_levels"),
                                          ("train: {wall_speed_start: 0}", "wall_speed"),
+                                         ("loss: {rollout_steps: -1}", "rollout"),
+                                         ("loss: {rollout_steps: 4, rollout_share: 0}", "rollout"),
                                          ("train: {wall_speed_start: 0.5, wall_speed_until: 1.5}", "wall_speed")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
