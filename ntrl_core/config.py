@@ -131,10 +131,11 @@ class RunConfig:
                               f"{m.grid_features!r}, {m.grid_min_res!r}, {m.grid_max_res!r}, {m.grid_table_size!r}")
         lc = self.loss
         if not (isinstance(lc.rollout_steps, int) and lc.rollout_steps >= 0 and 0 < lc.rollout_share <= 1
-                and (lc.rollout_step is None or lc.rollout_step > 0)):
-            raise ConfigError(f"loss.rollout_steps must be an integer >= 0, loss.rollout_share in (0, 1] and "
-                              f"loss.rollout_step > 0 (or null); got {lc.rollout_steps!r}, {lc.rollout_share!r}, "
-                              f"{lc.rollout_step!r}")
+                and (lc.rollout_step is None or lc.rollout_step > 0)
+                and (lc.rollout_huber is None or lc.rollout_huber > 0)):
+            raise ConfigError(f"loss.rollout_steps must be an integer >= 0, loss.rollout_share in (0, 1], "
+                              f"loss.rollout_step and loss.rollout_huber > 0 (or null); got {lc.rollout_steps!r}, "
+                              f"{lc.rollout_share!r}, {lc.rollout_step!r}, {lc.rollout_huber!r}")
         vp = self.train.val_pairs
         if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
             raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")

@@ -76,6 +76,9 @@ class LossConfig:
     rollout_step: float | None = None
     rollout_share: float = 0.25
     w_rollout: float = 3e-3
+    #: the rollout residual r's penalty: r^2 up to |r| = rollout_huber, linear beyond (a rollout
+    #: that clips a wall's slow band runs up a large cost, and squared it would dominate); None: r^2
+    rollout_huber: float | None = None
 
 
 def _second_differences(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
@@ -177,6 +180,14 @@ def _rollout_target(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor,
     return acc + t_end
 
 
+def _penalty(r: Tensor, huber: float | None) -> Tensor:
+    """r^2, or Huber's penalty scaled to match it: r^2 up to |r| = huber, 2 huber |r| - huber^2 beyond."""
+    if huber is None:
+        return r**2
+    a = r.abs()
+    return torch.where(a <= huber, r**2, 2 * huber * a - huber**2)
+
+
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
               input_grad: str = "tangent", per_pair: bool = False) -> tuple[Tensor, dict[str, Tensor]]:
@@ -238,7 +249,8 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
                                     lower, upper, ctx, speed)
             tgt_g = _rollout_target(model, qg_, qs_, fs_, t_, gg[:m].detach(), batch.sg[:m], "g", cfg,
                                     lower, upper, ctx, speed)
-        lr = torch.cat([(t[:m] - tgt_s) ** 2 + (t[:m] - tgt_g) ** 2, zero[m:]])
+        lr = torch.cat([_penalty(t[:m] - tgt_s, cfg.rollout_huber) + _penalty(t[:m] - tgt_g, cfg.rollout_huber),
+                        zero[m:]])
         parts["rollout"] = lr[:m]
         total = total + cfg.w_rollout * lr
 

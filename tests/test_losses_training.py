@@ -87,6 +87,19 @@ def test_rollout_td_is_exact_in_free_space_and_needs_the_speed():
         ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI)
 
 
+def test_rollout_huber_penalty_is_the_square_near_zero_and_linear_beyond():
+    from ntrl_core.losses import _penalty
+
+    r = torch.tensor([-2.0, -0.05, 0.0, 0.1, 3.0], dtype=torch.float64)
+    assert torch.equal(_penalty(r, None), r**2)
+    assert _penalty(r, 0.1).tolist() == pytest.approx([0.39, 0.0025, 0.0, 0.01, 0.59])
+    # the same slope either side of the knee: the penalty is smooth there
+    x = torch.tensor([0.1], dtype=torch.float64, requires_grad=True)
+    (g_in,) = torch.autograd.grad(_penalty(x - 1e-9, 0.1).sum(), x)
+    (g_out,) = torch.autograd.grad(_penalty(x + 1e-9, 0.1).sum(), x)
+    assert float(g_in) == pytest.approx(float(g_out), rel=1e-6)
+
+
 def test_rollout_td_sees_a_spurious_valley_from_farther_than_the_one_step_td():
     batch = _free_batch(n=2000)
     gap = ((batch.qs - batch.qg)[:, 0] - 0.3).abs()  # distance of the start from the valley
@@ -382,6 +395,7 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("train: {wall_speed_start: 0}", "wall_speed"),
                                          ("loss: {rollout_steps: -1}", "rollout"),
                                          ("loss: {rollout_steps: 4, rollout_share: 0}", "rollout"),
+                                         ("loss: {rollout_steps: 4, rollout_huber: 0}", "rollout"),
                                          ("train: {wall_speed_start: 0.5, wall_speed_until: 1.5}", "wall_speed")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
