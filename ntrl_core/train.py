@@ -195,7 +195,8 @@ def train(
                 scale = cosine_scale(frac, tc.lr_final_ratio)
                 for group in opt.param_groups:
                     group["lr"] = tc.lr * scale
-            floors = [speed_floor(frac, tc.wall_speed_start, sp.s_min, tc.wall_speed_until) for sp in speeds]
+            floors = ([speed_floor(frac, tc.wall_speed_start, sp.s_min, tc.wall_speed_until) for sp in speeds]
+                      if tc.wall_speed_start is not None else [0.0] * len(speeds))
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
                 loss, parts = 0.0, {}

@@ -656,3 +656,18 @@ def test_wall_speed_continuation_trains_on_the_raised_speed_then_the_scenes(tmp_
     assert seen[1][2][0] == pytest.approx(speed.s_min ** 0.5)
     # after the continuation: the scene's own speed, slow inside the box
     assert seen[-1][2] == pytest.approx([speed.s_min, 1.0]) and min(seen[-1][:2]) < 0.5
+
+
+def test_any_speed_callable_trains_but_continuation_needs_its_minimum():
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 2, 64, 1
+    samples = _free_batch(n=300)
+    samples = Batch(*(x.float() for x in (samples.qs, samples.qg, samples.ss, samples.sg, samples.ns, samples.ng)))
+    ones = lambda q: torch.ones(len(q), dtype=q.dtype)  # noqa: E731
+    _, records = train(robot, samples, cfg, progress=False, speed=ones)
+    assert len(records) == 2 and "wall_speed_floor" not in records[0]
+    cfg.train.wall_speed_start = 1.0
+    with pytest.raises(ValueError, match="wall_speed_start"):
+        train(robot, samples, cfg, progress=False, speed=ones)
