@@ -79,6 +79,11 @@ class LossConfig:
     #: the rollout residual r's penalty: r^2 up to |r| = rollout_huber, linear beyond (a rollout
     #: that clips a wall's slow band runs up a large cost, and squared it would dominate); None: r^2
     rollout_huber: float | None = None
+    #: charge only rollouts that stalled: still going after rollout_steps steps, yet less than
+    #: half their path length from where they began (they folded back: a valley's floor). A
+    #: greedy path on an imperfect field is slower than the geodesic, so every target is biased
+    #: upwards (docs/RESULTS.md 3m); a stall is what only a spurious minimum makes
+    rollout_stalls_only: bool = False
 
 
 def _second_differences(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor, t: Tensor, ctx,
@@ -158,9 +163,11 @@ def _rollout_target(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor,
                     s0: Tensor, end: str, cfg: LossConfig, lower: Tensor, upper: Tensor, ctx,
                     speed: Callable[[Tensor], Tensor] | None) -> Tensor:
     """The n-step TD target (B,) from the moving end q (B, dof), where T = t0, its gradient g0
-    and S* = s0 are known: summed step costs down -grad T plus T at the last state."""
+    and S* = s0 are known: summed step costs down -grad T plus T at the last state; and which
+    rollouts stalled (B,) bool (see LossConfig.rollout_stalls_only)."""
     h = cfg.rollout_step if cfg.rollout_step is not None else cfg.td_step
     acc = torch.zeros_like(t0)
+    q_start = q
     active = torch.ones_like(t0, dtype=torch.bool)
     t, g, s = t0, g0, s0
     for k in range(cfg.rollout_steps):
@@ -177,7 +184,8 @@ def _rollout_target(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor,
     f = model.embed(q, ctx)
     t_end = model.time_from_embeddings(q, other, f, f_other) if end == "s" else \
         model.time_from_embeddings(other, q, f_other, f)
-    return acc + t_end
+    stalled = active & ((q - q_start).norm(dim=-1) < 0.5 * h * cfg.rollout_steps)
+    return acc + t_end, stalled
 
 
 def _penalty(r: Tensor, huber: float | None) -> Tensor:
@@ -245,12 +253,16 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
         with torch.no_grad():
             fs_, fg_ = fs[:m].detach(), fg[:m].detach()
             t_, qs_, qg_ = t[:m].detach(), batch.qs[:m], batch.qg[:m]
-            tgt_s = _rollout_target(model, qs_, qg_, fg_, t_, gs[:m].detach(), batch.ss[:m], "s", cfg,
-                                    lower, upper, ctx, speed)
-            tgt_g = _rollout_target(model, qg_, qs_, fs_, t_, gg[:m].detach(), batch.sg[:m], "g", cfg,
-                                    lower, upper, ctx, speed)
-        lr = torch.cat([_penalty(t[:m] - tgt_s, cfg.rollout_huber) + _penalty(t[:m] - tgt_g, cfg.rollout_huber),
-                        zero[m:]])
+            tgt_s, stall_s = _rollout_target(model, qs_, qg_, fg_, t_, gs[:m].detach(), batch.ss[:m], "s", cfg,
+                                             lower, upper, ctx, speed)
+            tgt_g, stall_g = _rollout_target(model, qg_, qs_, fs_, t_, gg[:m].detach(), batch.sg[:m], "g", cfg,
+                                             lower, upper, ctx, speed)
+            if cfg.rollout_stalls_only:
+                ws, wg = stall_s.to(t.dtype), stall_g.to(t.dtype)
+            else:
+                ws = wg = torch.ones_like(t_)
+        hub = cfg.rollout_huber
+        lr = torch.cat([ws * _penalty(t[:m] - tgt_s, hub) + wg * _penalty(t[:m] - tgt_g, hub), zero[m:]])
         parts["rollout"] = lr[:m]
         total = total + cfg.w_rollout * lr
 

@@ -112,6 +112,13 @@ def test_rollout_td_sees_a_spurious_valley_from_farther_than_the_one_step_td():
     assert float(one["per_pair"][band].max()) < 1e-12  # one step never crosses the kink
     # ten steps reach the valley, cross it and stall there while their cost grows: T looks too low
     assert float(n["per_pair"][band].min()) > 1e-3 * 0.02**2 and float(n["per_pair"][far].max()) < 1e-12
+    # only the stalled: those that fold back within half their path (from closer than 0.1 here)
+    cfg = LossConfig(td=False, rollout_steps=10, rollout_share=1.0, rollout_stalls_only=True, **common)
+    _, st = ntrl_loss(Trench(), batch, cfg, LO, HI, speed=_ones, per_pair=True)
+    near = (gap > 0.02) & (gap < 0.08)
+    assert float(st["per_pair"][near].min()) > 1e-3 * 0.02**2
+    assert float(st["per_pair"][(gap > 0.12) & (gap < 0.15)].max()) == 0.0
+    assert torch.equal(st["per_pair"][near], n["per_pair"][near])
 
 
 def test_wrong_speed_is_penalised_by_eikonal_and_td():
