@@ -87,6 +87,27 @@ def test_rollout_td_is_exact_in_free_space_and_needs_the_speed():
         ntrl_loss(ScaledEuclid(1.0), _free_batch(), cfg, LO, HI)
 
 
+def test_rollout_steps_of_a_real_field_follow_its_gradient_at_either_end():
+    """The rollout's fast path (one tangent pass of the moving end, the other's embedding
+    reused) gives what the model's own time_grad_embed gives, for each end; IQE, an asymmetric
+    metric with no closed-form gradient, checks the generic path's choice of end."""
+    from ntrl_core.losses import _time_grad_at
+
+    g = torch.Generator().manual_seed(3)
+    q, other = torch.rand(16, 2, generator=g) - 0.5, torch.rand(16, 2, generator=g) - 0.5
+    for metric in ("l1linf", "iqe"):
+        torch.manual_seed(0)
+        m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16, metric=metric))
+        with torch.no_grad():
+            f_other = m.embed(other)
+            t_ref, gs_ref, _, _, _ = m.time_grad_embed(q, other)
+            t_ref_g, _, gg_ref, _, _ = m.time_grad_embed(other, q)
+            t, gq = _time_grad_at(m, q, other, f_other, None, "s")
+            t_g, gq_g = _time_grad_at(m, q, other, f_other, None, "g")
+        assert torch.allclose(t, t_ref, atol=1e-6) and torch.allclose(gq, gs_ref, atol=1e-5)
+        assert torch.allclose(t_g, t_ref_g, atol=1e-6) and torch.allclose(gq_g, gg_ref, atol=1e-5)
+
+
 def test_rollout_huber_penalty_is_the_square_near_zero_and_linear_beyond():
     from ntrl_core.losses import _penalty
 
