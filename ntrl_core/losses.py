@@ -120,7 +120,8 @@ def _laplacians_fd(model: TimeField, qs: Tensor, qg: Tensor, fs: Tensor, fg: Ten
 
 
 def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float | Tensor, cfg: LossConfig,
-               speed: Callable[[Tensor], Tensor] | None, with_end_speed: bool = False) -> Tensor:
+               speed: Callable[[Tensor], Tensor] | None, with_end_speed: bool = False
+               ) -> Tensor | tuple[Tensor, Tensor]:
     """Travel time of the TD step q -> q1 (B, dof) of length h (a float, or (B,)), where
     S*(q) = s0 (B,). -> (B,); with_end_speed: (cost (B,), S*(q1) (B,))."""
     if cfg.td_cost == "start":
@@ -140,28 +141,9 @@ def _step_cost(q: Tensor, q1: Tensor, s0: Tensor, h: float | Tensor, cfg: LossCo
     return (cost, 1.0 / inv[-1]) if with_end_speed else cost
 
 
-def _time_grad_at(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor, ctx, end: str
-                  ) -> tuple[Tensor, Tensor]:
-    """T and its gradient w.r.t. one moving end q (B, dof), the other end's embedding f_other
-    given: end "s" -> (T(q, other), dT/dq), "g" -> (T(other, q), dT/dq). Both (B,), (B, dof)."""
-    metric = getattr(model, "metric", None)
-    if metric is not None and hasattr(metric, "analytic_grad") and not model.cfg.euclidean_prior:
-        f, tf = model.embed_tangent(q, ctx)
-        if end == "s":
-            t, g, _ = metric.analytic_grad(f, f_other)
-        else:
-            t, _, g = metric.analytic_grad(f_other, f)
-        return t, torch.einsum("bkf,bf->bk", tf, g)
-    if end == "s":
-        t, g, _, _, _ = model.time_grad_embed(q, other, ctx)
-    else:
-        t, _, g, _, _ = model.time_grad_embed(other, q, ctx)
-    return t.detach(), g.detach()
-
-
 def _rollout_target(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor, t0: Tensor, g0: Tensor,
                     s0: Tensor, end: str, cfg: LossConfig, lower: Tensor, upper: Tensor, ctx,
-                    speed: Callable[[Tensor], Tensor] | None) -> Tensor:
+                    speed: Callable[[Tensor], Tensor]) -> tuple[Tensor, Tensor]:
     """The n-step TD target (B,) from the moving end q (B, dof), where T = t0, its gradient g0
     and S* = s0 are known: summed step costs down -grad T plus T at the last state; and which
     rollouts stalled (B,) bool (see LossConfig.rollout_stalls_only)."""
@@ -172,7 +154,7 @@ def _rollout_target(model: TimeField, q: Tensor, other: Tensor, f_other: Tensor,
     t, g, s = t0, g0, s0
     for k in range(cfg.rollout_steps):
         if k > 0:
-            t, g = _time_grad_at(model, q, other, f_other, ctx, end)
+            t, g = (x.detach() for x in model.time_grad_one_end(q, other, f_other, end, ctx))
         q1 = torch.clamp(q - h * g / g.norm(dim=-1, keepdim=True).clamp_min(1e-8), lower, upper)
         # the step's own length: a step clamped at the bounds is shorter than h
         cost, s1 = _step_cost(q, q1, s, (q1 - q).norm(dim=-1), cfg, speed, with_end_speed=True)
@@ -251,18 +233,15 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             raise ValueError("loss.rollout_steps needs the speed field (ntrl_loss(..., speed=...))")
         m = max(1, int(round(cfg.rollout_share * t.shape[0])))
         with torch.no_grad():
-            fs_, fg_ = fs[:m].detach(), fg[:m].detach()
-            t_, qs_, qg_ = t[:m].detach(), batch.qs[:m], batch.qg[:m]
-            tgt_s, stall_s = _rollout_target(model, qs_, qg_, fg_, t_, gs[:m].detach(), batch.ss[:m], "s", cfg,
-                                             lower, upper, ctx, speed)
-            tgt_g, stall_g = _rollout_target(model, qg_, qs_, fs_, t_, gg[:m].detach(), batch.sg[:m], "g", cfg,
-                                             lower, upper, ctx, speed)
-            if cfg.rollout_stalls_only:
-                ws, wg = stall_s.to(t.dtype), stall_g.to(t.dtype)
-            else:
-                ws = wg = torch.ones_like(t_)
-        hub = cfg.rollout_huber
-        lr = torch.cat([ws * _penalty(t[:m] - tgt_s, hub) + wg * _penalty(t[:m] - tgt_g, hub), zero[m:]])
+            qs_, qg_, t_ = batch.qs[:m], batch.qg[:m], t[:m].detach()
+            tgt_s, stall_s = _rollout_target(model, qs_, qg_, fg[:m].detach(), t_, gs[:m].detach(), batch.ss[:m],
+                                             "s", cfg, lower, upper, ctx, speed)
+            tgt_g, stall_g = _rollout_target(model, qg_, qs_, fs[:m].detach(), t_, gg[:m].detach(), batch.sg[:m],
+                                             "g", cfg, lower, upper, ctx, speed)
+        pen_s, pen_g = _penalty(t[:m] - tgt_s, cfg.rollout_huber), _penalty(t[:m] - tgt_g, cfg.rollout_huber)
+        if cfg.rollout_stalls_only:
+            pen_s, pen_g = pen_s * stall_s, pen_g * stall_g
+        lr = torch.cat([pen_s + pen_g, zero[m:]])
         parts["rollout"] = lr[:m]
         total = total + cfg.w_rollout * lr
 

@@ -36,6 +36,10 @@ class ScaledEuclid:
         n = d.norm(dim=-1)
         return self.k * n, self.k * d / n[:, None], -self.k * d / n[:, None], qs, qg
 
+    def time_grad_one_end(self, q, other, f_other, end="s", ctx=None):
+        t, gs, gg, _, _ = self.time_grad_embed(*((q, other) if end == "s" else (other, q)))
+        return t, (gs if end == "s" else gg)
+
 
 def _free_batch(n=256, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -55,12 +59,12 @@ def test_exact_free_space_field_has_zero_eikonal_and_td_loss():
     assert float(logs["td"]) < 1e-12
 
 
-class Trench:
+class Trench(ScaledEuclid):
     """A stand-in field T = |(q_s - q_g) . e_x - 0.3| + 0.5: |grad T| = 1 everywhere but on a
     spurious valley (a convex kink at T = 0.5) that runs across the box away from the goal."""
 
-    def embed(self, q, ctx=None):
-        return q
+    def __init__(self) -> None:
+        super().__init__(1.0)
 
     def time_from_embeddings(self, qs, qg, fs, fg):
         return ((fs - fg)[:, 0] - 0.3).abs() + 0.5
@@ -88,11 +92,9 @@ def test_rollout_td_is_exact_in_free_space_and_needs_the_speed():
 
 
 def test_rollout_steps_of_a_real_field_follow_its_gradient_at_either_end():
-    """The rollout's fast path (one tangent pass of the moving end, the other's embedding
-    reused) gives what the model's own time_grad_embed gives, for each end; IQE, an asymmetric
-    metric with no closed-form gradient, checks the generic path's choice of end."""
-    from ntrl_core.losses import _time_grad_at
-
+    """TimeField.time_grad_one_end's fast path (one tangent pass of the moving end, the other's
+    embedding reused) gives what time_grad_embed gives, for each end; IQE, an asymmetric metric
+    with no closed-form gradient, checks the generic path's choice of end."""
     g = torch.Generator().manual_seed(3)
     q, other = torch.rand(16, 2, generator=g) - 0.5, torch.rand(16, 2, generator=g) - 0.5
     for metric in ("l1linf", "iqe"):
@@ -102,8 +104,8 @@ def test_rollout_steps_of_a_real_field_follow_its_gradient_at_either_end():
             f_other = m.embed(other)
             t_ref, gs_ref, _, _, _ = m.time_grad_embed(q, other)
             t_ref_g, _, gg_ref, _, _ = m.time_grad_embed(other, q)
-            t, gq = _time_grad_at(m, q, other, f_other, None, "s")
-            t_g, gq_g = _time_grad_at(m, q, other, f_other, None, "g")
+            t, gq = m.time_grad_one_end(q, other, f_other, "s")
+            t_g, gq_g = m.time_grad_one_end(q, other, f_other, "g")
         assert torch.allclose(t, t_ref, atol=1e-6) and torch.allclose(gq, gs_ref, atol=1e-5)
         assert torch.allclose(t_g, t_ref_g, atol=1e-6) and torch.allclose(gq_g, gg_ref, atol=1e-5)
 
@@ -610,11 +612,16 @@ def test_priority_draws_favour_the_pairs_with_the_largest_last_loss():
 def test_priority_training_runs_and_records_each_drawn_pairs_loss(tmp_path, monkeypatch):
     import ntrl_core.train as train_mod
 
-    made = []
+    made, updates = [], []
     real = train_mod.PairDraw
 
+    class Spy(real):
+        def update(self, idx, per_pair):
+            updates.append((idx.clone(), per_pair.detach().clone()))
+            super().update(idx, per_pair)
+
     def spy(*a):
-        made.append(real(*a))
+        made.append(Spy(*a))
         return made[-1]
 
     monkeypatch.setattr(train_mod, "PairDraw", spy)
@@ -629,6 +636,10 @@ def test_priority_training_runs_and_records_each_drawn_pairs_loss(tmp_path, monk
     assert all(np.isfinite(r["loss"]) for r in records) and "per_pair" not in records[-1]
     score = made[0].score
     assert score is not None and int((score != 1.0).sum()) > 50  # drawn pairs carry their own scores
+    idx, loss = updates[-1]  # the last step's pairs hold its losses over its batch's mean
+    once = torch.bincount(idx, minlength=300)[idx] == 1  # (a pair drawn twice in the step is skipped)
+    assert int(once.sum()) > 20
+    assert torch.allclose(score[idx[once]], (loss / loss.mean())[once].float(), rtol=1e-5)
 
 
 def test_grid_tables_train_without_weight_decay():

@@ -156,6 +156,25 @@ class TimeField(nn.Module):
             t, gs, gg = self._add_prior(qs, qg, t, gs, gg)
         return t, gs, gg, fs, fg
 
+    def time_grad_one_end(self, q: Tensor, other: Tensor, f_other: Tensor, end: str = "s",
+                          ctx: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """T and its gradient w.r.t. one moving end q (B, dof), the other end's embedding f_other
+        (B, latent) already known: end "s" -> (T(q, other), dT/dq), "g" -> (T(other, q), dT/dq),
+        shapes (B,), (B, dof). With a closed-form metric gradient only q is embedded (a policy
+        rollout moves one end, so the other's embedding is reused); otherwise both ends are."""
+        if self.metric is None or not hasattr(self.metric, "analytic_grad") or self.cfg.euclidean_prior:
+            if end == "s":
+                t, g, _, _, _ = self.time_grad_embed(q, other, ctx)
+            else:
+                t, _, g, _, _ = self.time_grad_embed(other, q, ctx)
+            return t, g
+        f, tf = self.embed_tangent(q, ctx)
+        if end == "s":
+            t, g, _ = self.metric.analytic_grad(f, f_other)
+        else:
+            t, _, g = self.metric.analytic_grad(f_other, f)
+        return t, torch.einsum("bkf,bf->bk", tf, g)
+
     @staticmethod
     def _add_prior(qs: Tensor, qg: Tensor, t: Tensor, gs: Tensor, gg: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         d = qs - qg
