@@ -124,7 +124,9 @@ def cmd_train(args) -> int:
     samples = make_samples(robot, speed, cfg.samples)
     t_samples = time.perf_counter() - t0
     goals = default_eval_goals(robot)
-    evaluator = (lambda m: fmm_error(m, robot, speed, goals, cfg.train.eval_grid)) if cfg.train.eval_every else None
+    refs: dict = {}  # fast marching per goal, solved at the first evaluation only
+    evaluator = ((lambda m: fmm_error(m, robot, speed, goals, cfg.train.eval_grid, ref_grid=cfg.train.eval_ref_grid,
+                                      refs=refs)) if cfg.train.eval_every else None)
     meta = {"scene": str(scene_copy.relative_to(out)), "kind": scene.kind, "dof": robot.dof,
             "status": "training", "sample_time_s": round(t_samples, 3)}
     log = out / "log.jsonl"

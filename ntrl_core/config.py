@@ -10,6 +10,7 @@ import yaml
 
 from .losses import LossConfig
 from .model.timefield import ModelConfig
+from .roadmap import RoadmapConfig
 from .samples import SampleConfig
 from .speed import SpeedConfig
 
@@ -35,6 +36,11 @@ class TrainConfig:
     rollback: bool = True
     rollback_ratio: float = 1.2
     rollback_keep: int = 5
+    #: give up a rollback after this many in a row and keep the epoch: when every epoch from the
+    #: restored state jumps again, the jump is measured against a loss that was the lowest of
+    #: noisy epochs, not caused by one bad step (a run with roadmap anchors sat at one state for
+    #: 140 epochs so; docs/RESULTS.md 3n). 0: never give up (the demo)
+    rollback_max_repeats: int = 5
     device: str = "cpu"
     threads: int | None = None  # None: all cores
     #: torch.compile the loss (1.5x per step on a 2-core CPU at width 128, ~30 s to compile:
@@ -49,6 +55,9 @@ class TrainConfig:
     #: log the error against fast marching every N epochs (0 = never; costs one grid solve)
     eval_every: int = 0
     eval_grid: int = 64
+    #: compare with fast marching solved on this finer grid, read at the eval_grid cells (None:
+    #: on eval_grid itself, whose own error is several percent in a maze, docs/RESULTS.md 3h)
+    eval_ref_grid: int | None = None
     #: stop early once the logged relative error against fast marching is below this
     target_rel_error: float | None = None
     #: stop after this many seconds of training (None = run all epochs)
@@ -77,6 +86,7 @@ class RunConfig:
     speed: SpeedConfig = field(default_factory=SpeedConfig)
     samples: SampleConfig = field(default_factory=SampleConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    roadmap: RoadmapConfig = field(default_factory=RoadmapConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -88,7 +98,7 @@ class RunConfig:
         if d is None:
             return cfg
         if not isinstance(d, dict):
-            raise ConfigError("a config must be a mapping of sections (model, loss, speed, samples, train)")
+            raise ConfigError("a config must be a mapping of sections (model, loss, speed, samples, train, roadmap)")
         out = {}
         for f in dataclasses.fields(cls):
             section = getattr(cfg, f.name)
@@ -136,6 +146,20 @@ class RunConfig:
             raise ConfigError(f"loss.rollout_steps must be an integer >= 0, loss.rollout_share in (0, 1], "
                               f"loss.rollout_step and loss.rollout_huber > 0 (or null); got {lc.rollout_steps!r}, "
                               f"{lc.rollout_share!r}, {lc.rollout_step!r}, {lc.rollout_huber!r}")
+        r = self.roadmap
+        if not (isinstance(r.nodes, int) and r.nodes >= 0) or (r.nodes and not (
+                r.nodes > r.neighbours >= 1 and r.sources >= 1 and r.edge_samples >= 2 and r.pairs >= 1
+                and r.weight >= 0)):
+            raise ConfigError(f"roadmap.nodes must be an integer >= 0; with nodes, nodes > neighbours >= 1, "
+                              f"sources >= 1, edge_samples >= 2, pairs >= 1 and weight >= 0; got {r.nodes!r}, "
+                              f"{r.neighbours!r}, {r.sources!r}, {r.edge_samples!r}, {r.pairs!r}, {r.weight!r}")
+        rm = self.train.rollback_max_repeats
+        if not (isinstance(rm, int) and rm >= 0):
+            raise ConfigError(f"train.rollback_max_repeats must be an integer >= 0; got {rm!r}")
+        eg, er = self.train.eval_grid, self.train.eval_ref_grid
+        if er is not None and not (isinstance(er, int) and er >= eg):
+            raise ConfigError(f"train.eval_ref_grid must be an integer of at least train.eval_grid ({eg}), or null; "
+                              f"got {er!r}")
         vp = self.train.val_pairs
         if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
             raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")

@@ -29,7 +29,7 @@ def field_on_grid(model: TimeField, robot: Robot, goal: np.ndarray, n: int, ctx=
 
 
 def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarray, n: int,
-              ctx=None, ref_grid: int | None = None) -> dict[str, float]:
+              ctx=None, ref_grid: int | None = None, refs: dict | None = None) -> dict[str, float]:
     """Mean absolute and relative error of T against fast marching over the reachable free cells,
     averaged over ``goals`` (G, dof); unit time. rel = mean|T - T_fmm| / mean(T_fmm).
 
@@ -39,19 +39,32 @@ def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarr
     ref_grid: solve fast marching on this finer grid and compare at the n-grid's cells (the same
     cells); fast marching's own error at n cells is part of the error otherwise (maze_a at 128:
     T 3 % above the converged solution, docs/RESULTS.md 3h).
+    refs: a dict that keeps the fast-marching solutions between calls (they depend on the goals
+    and grids only), so that training's repeated evaluations solve each once.
     """
+    refs = {} if refs is None else refs
+
+    def reference(goal: np.ndarray, through: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        key = (goal.tobytes(), through, n, ref_grid)
+        if key not in refs:
+            coarse = fmm_travel_time(robot, speed, goal, n, through_obstacles=through).T
+            fine = (None if not ref_grid else
+                    _resample(fmm_travel_time(robot, speed, goal, ref_grid, through_obstacles=through).T,
+                              robot, ref_grid, n))
+            refs[key] = (coarse, fine)
+        return refs[key]
+
     errs: dict[str, list[float]] = {k: [] for k in ("abs_error", "rel_error", "abs_error_same_pde",
                                                      "rel_error_same_pde", "spurious_minima")}
     for goal in np.atleast_2d(goals):
         t = field_on_grid(model, robot, goal, n, ctx)
         for suffix, through in (("", False), ("_same_pde", True)):
-            ref = fmm_travel_time(robot, speed, goal, n, through_obstacles=through).T
+            ref, fine = reference(np.asarray(goal, dtype=np.float64), through)
             ok = np.isfinite(ref)
             if not through:  # among the cells a path reaches
                 errs["spurious_minima"].append(spurious_minima(t, ok, robot, goal))
-            if ref_grid:
-                ref = _resample(fmm_travel_time(robot, speed, goal, ref_grid, through_obstacles=through).T,
-                                robot, ref_grid, n)
+            if fine is not None:
+                ref = fine
                 ok &= np.isfinite(ref)
             err = np.abs(t[ok] - ref[ok])
             errs["abs_error" + suffix].append(float(err.mean()))

@@ -277,6 +277,12 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
     return total.mean(), logs
 
 
+def roadmap_loss(model: TimeField, qa: Tensor, qb: Tensor, t_graph: Tensor, ctx: Tensor | None = None) -> Tensor:
+    """L_G = mean (T(qa, qb) - T_G)^2 over roadmap anchors: qa, qb (K, dof), T_G (K,)
+    (roadmap.py). No causality weight: the anchors' point is to fix the far levels."""
+    return (model(qa, qb, ctx) - t_graph).square().mean()
+
+
 def mean_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
               input_grad: str = "autograd", chunk: int = 2000) -> dict[str, float]:

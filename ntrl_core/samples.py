@@ -92,10 +92,10 @@ def _goals(rng: np.random.Generator, starts: np.ndarray, lo: np.ndarray, hi: np.
 
 
 def prune_cache(cache: Path, max_mb: float, keep: Path | None = None) -> list[Path]:
-    """Delete the least recently used sample files in ``cache`` until they total at most
-    ``max_mb`` (``keep`` always stays). Returns the deleted paths."""
+    """Delete the least recently used sample (and roadmap) files in ``cache`` until they total
+    at most ``max_mb`` (``keep`` always stays). Returns the deleted paths."""
     entries = []
-    for f in cache.glob("samples-*.npz"):
+    for f in [*cache.glob("samples-*.npz"), *cache.glob("roadmap-*.npz")]:
         try:
             st = f.stat()
         except OSError:

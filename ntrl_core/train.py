@@ -16,8 +16,9 @@ from tqdm.auto import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import RunConfig
-from .losses import Batch, mean_loss, ntrl_loss
+from .losses import Batch, mean_loss, ntrl_loss, roadmap_loss
 from .model.timefield import TimeField
+from .roadmap import make_roadmap
 from .robot import Robot
 from .speed import SpeedField
 
@@ -163,6 +164,10 @@ def train(
         # as many trained pairs, for a like-for-like comparison
         seen = [d.rows(slice(0, tc.val_pairs)) for d in datas]
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
+    rc = cfg.roadmap
+    # on the host: each step draws its anchors there and moves them
+    roadmaps = ([make_roadmap(r, sp, rc, cfg.samples.cache_dir, cfg.samples.cache_max_mb)
+                 for r, sp in zip(robots, speeds, strict=True)] if rc.nodes else [None] * len(robots))
     draws = [PairDraw(len(d), tc.priority, tc.priority_uniform, gen) for d in datas]
 
     # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
@@ -181,6 +186,7 @@ def train(
     records: list[dict] = []
     history: deque = deque(maxlen=tc.rollback_keep)  # (loss, model state, optimiser state)
     prev_loss: float | None = None
+    repeats = 0  # rollbacks in a row
     best_err = math.inf
     t0 = time.perf_counter()
     bar = tqdm(range(1, tc.epochs + 1), desc="train", disable=not progress, dynamic_ncols=True)
@@ -200,7 +206,8 @@ def train(
             total, terms = 0.0, {}
             for _ in range(tc.steps_per_epoch):
                 loss, parts = 0.0, {}
-                for data, draw, (lower, upper), cl, sp, fl in zip(datas, draws, bounds, clouds, speeds, floors):
+                for data, draw, (lower, upper), cl, sp, fl, rm in zip(datas, draws, bounds, clouds, speeds, floors,
+                                                                      roadmaps):
                     idx = draw.draw(per_scene)
                     batch = data.rows(idx.to(device))
                     if fl > 0:
@@ -209,6 +216,12 @@ def train(
                     s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp)
                     if "per_pair" in s_parts:
                         draw.update(idx, s_parts.pop("per_pair"))
+                    if rm is not None:
+                        qa, qb, tg = rm.draw(rc.pairs, gen)
+                    if rm is not None and len(tg):
+                        lg = roadmap_loss(model, qa.to(device), qb.to(device), tg.to(device), ctx)
+                        s_loss = s_loss + rc.weight * lg
+                        s_parts["roadmap"] = lg.detach()
                     loss = loss + s_loss / len(datas)
                     for k, v in s_parts.items():
                         parts[k] = parts.get(k, 0.0) + v / len(datas)
@@ -221,15 +234,19 @@ def train(
                     terms[k] = terms.get(k, 0.0) + float(v) / tc.steps_per_epoch
             epoch_loss = total / tc.steps_per_epoch
             rolled = False
+            stuck = tc.rollback_max_repeats and repeats >= tc.rollback_max_repeats
             if not math.isfinite(epoch_loss) or (
                 tc.rollback and prev_loss is not None and epoch_loss > tc.rollback_ratio * prev_loss and history
+                and not stuck
             ):
                 # a loss spike usually means a bad step: go back to the best recent state
                 best = min(history, key=lambda h: h[0])
                 model.load_state_dict(best[1])
                 opt.load_state_dict(best[2])
                 epoch_loss, rolled = best[0], True
+                repeats += 1
             else:
+                repeats = 0
                 history.append((epoch_loss, copy.deepcopy(model.state_dict()), copy.deepcopy(opt.state_dict())))
             prev_loss = epoch_loss
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,

@@ -215,3 +215,15 @@ def test_diag_maze_fit_fits_and_logs_the_ntrl_loss_of_the_fit(run, tmp_path):
         assert all(np.isfinite(r[k]) and r[k] >= 0 for k in ("ntrl_loss", "eikonal", "td", "normal", "rel_error"))
     # the regression does fit: its error falls from one evaluation to the next (31 -> 26 % here)
     assert log[1]["rel_error_same_pde"] < log[0]["rel_error_same_pde"]
+
+
+def test_diag_roadmap_compares_the_roadmap_with_fast_marching(run, tmp_path):
+    out = tmp_path / "rm.json"
+    p = _script("diag_roadmap.py", str(run / "scene.yaml"), "--nodes", "1500", "--neighbours", "24", "--sources",
+                "8", "--grid", "256", "--checked", "2", "--json", str(out))
+    assert p.returncode == 0, p.stderr
+    rows = json.loads(out.read_text())["sources"]
+    assert len(rows) == 2
+    for r in rows:
+        # an upper bound, and a close one: a few percent above converged fast marching
+        assert 0.99 < r["ratio_median"] < 1.06 and r["rel_error"] < 0.06 and r["nodes"] > 1000

@@ -263,3 +263,27 @@ def test_spurious_minima_counts_the_valleys_of_a_field_but_not_its_goal(dim: int
     assert spurious_minima(valleys, free, rob, goal) == 2
     inside = np.where(free, t, -5.0)  # obstacle cells are left out, however low
     assert spurious_minima(inside, free, rob, goal) == 0
+
+
+def test_fmm_error_solves_each_reference_once_with_a_cache(monkeypatch) -> None:
+    """Training evaluates every few epochs against the same references: with ``refs`` each goal's
+    fast marching (coarse, fine, both PDEs) is solved once, and the errors are unchanged."""
+    import ntrl_core.evaluate as ev
+
+    class Straight:
+        def __call__(self, qs, qg, ctx=None):
+            return 1.1 * (qs - qg).norm(dim=-1)
+
+    rob = PointRobot(Scene(2, [0.0, 0.0], [1.0, 1.0], obstacles=[Disc([0.5, 0.5], 0.2)]))
+    sp = constant_speed(rob)
+    goals = np.array([[-0.4, -0.4], [0.35, 0.4]])
+    calls = []
+    real = ev.fmm_travel_time
+    monkeypatch.setattr(ev, "fmm_travel_time", lambda *a, **k: calls.append(a[3]) or real(*a, **k))
+    plain = ev.fmm_error(Straight(), rob, sp, goals, 24, ref_grid=48)
+    assert len(calls) == 8  # 2 goals x 2 PDEs x (coarse + fine)
+    refs: dict = {}
+    first = ev.fmm_error(Straight(), rob, sp, goals, 24, ref_grid=48, refs=refs)
+    again = ev.fmm_error(Straight(), rob, sp, goals, 24, ref_grid=48, refs=refs)
+    assert len(calls) == 16 and first == plain == again
+    assert plain["rel_error"] > 0.05  # the field is 10 % slow in the open: a real error was measured

@@ -426,7 +426,10 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("loss: {rollout_steps: -1}", "rollout"),
                                          ("loss: {rollout_steps: 4, rollout_share: 0}", "rollout"),
                                          ("loss: {rollout_steps: 4, rollout_huber: 0}", "rollout"),
-                                         ("train: {wall_speed_start: 0.5, wall_speed_until: 1.5}", "wall_speed")])
+                                         ("train: {wall_speed_start: 0.5, wall_speed_until: 1.5}", "wall_speed"),
+                                         ("train: {eval_grid: 64, eval_ref_grid: 32}", "eval_ref_grid"),
+                                         ("train: {eval_ref_grid: 256.5}", "eval_ref_grid"),
+                                         ("train: {rollback_max_repeats: -1}", "rollback_max_repeats")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
@@ -710,3 +713,26 @@ def test_any_speed_callable_trains_but_continuation_needs_its_minimum():
     cfg.train.wall_speed_start = 1.0
     with pytest.raises(ValueError, match="wall_speed_start"):
         train(robot, samples, cfg, progress=False, speed=ones)
+
+
+@pytest.mark.parametrize("repeats, expected", [(3, [False, True, True, True, False, True, True, True, False]),
+                                               (0, [False] + [True] * 8)])
+def test_rollback_gives_up_after_its_repeats_and_keeps_the_epoch(monkeypatch, repeats, expected):
+    """Every epoch's loss doubles: each is rolled back, but never more than ``repeats`` in a row
+    (0: forever, the demo)."""
+    import ntrl_core.train as tr
+
+    calls = []
+
+    def doubling(model, batch, *a, **k):
+        calls.append(1)
+        zero = sum(p.sum() for p in model.parameters()) * 0.0
+        return zero + 2.0 ** ((len(calls) - 1) // 2), {}
+
+    monkeypatch.setattr(tr, "ntrl_loss", doubling)
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 9, 64, 2
+    cfg.train.rollback_max_repeats = repeats
+    _, records = train(PointRobot(Scene(2, [0, 0], [1, 1])), _free_batch(), cfg, progress=False)
+    assert [r["rolled_back"] for r in records] == expected

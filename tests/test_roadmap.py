@@ -1,0 +1,163 @@
+"""The roadmap of travel times: upper bounds that stay close in free space, edges that never
+cross obstacles, the cache, the settings it refuses, and its loss term in training."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ntrl_core.config import ConfigError, RunConfig
+from ntrl_core.losses import roadmap_loss
+from ntrl_core.model import ModelConfig
+from ntrl_core.roadmap import RoadmapConfig, build_roadmap, make_roadmap
+from ntrl_core.robot import PointRobot
+from ntrl_core.samples import SampleConfig, make_samples
+from ntrl_core.scene import Scene
+from ntrl_core.scene.boxes import Boxes
+from ntrl_core.speed import SpeedConfig, SpeedField
+from ntrl_core.train import train
+
+torch.set_num_threads(1)
+
+
+def _free(d_max: float = 0.002) -> tuple[PointRobot, SpeedField]:
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    return robot, SpeedField(robot, SpeedConfig(d_min=d_max / 2, d_max=d_max), "generic")
+
+
+def _pairs(rm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (source, node) pair: positions (M N, dof) twice and T_G (M N,)."""
+    nodes, src, t = rm.nodes.numpy(), rm.sources.numpy(), rm.times.numpy()
+    a = np.repeat(nodes[src], len(nodes), axis=0)
+    b = np.tile(nodes, (len(src), 1))
+    return a, b, t.ravel()
+
+
+def test_free_space_times_bound_the_straight_line_from_above_and_stay_close():
+    robot, speed = _free()  # S* = 1 beyond 0.002 of the bounds
+    rm = build_roadmap(robot, speed, RoadmapConfig(nodes=3000, neighbours=24, sources=20))
+    a, b, t = _pairs(rm)
+    d = np.linalg.norm(a - b, axis=1)
+    # only nodes too close to a wall for any edge to be certified are cut off
+    ok = np.isfinite(t)
+    assert ok.mean() > 0.98
+    far = ok & (d > 0.2)
+    assert np.all(t[ok] >= d[ok] - 1e-5)  # a path in the graph is a path: never shorter than the chord
+    ratio = t[far] / d[far]
+    assert np.median(ratio) < 1.03 and np.percentile(ratio, 99) < 1.06, (np.median(ratio), ratio.max())
+
+
+def test_a_wall_with_a_door_is_gone_around_never_through():
+    # a wall across the box at x = 0.5 (unit x = 0), with a door in the top fifth
+    wall = Boxes(np.array([[0.5, 0.4]]), np.array([[0.04, 0.8]]))
+    robot = PointRobot(Scene(2, [0, 0], [1, 1], [wall]))
+    speed = SpeedField(robot, SpeedConfig(d_min=0.001, d_max=0.002), "generic")
+    rm = build_roadmap(robot, speed, RoadmapConfig(nodes=4000, neighbours=24, sources=30, seed=3))
+    a, b, t = _pairs(rm)
+    ok = np.isfinite(t)
+    assert ok.mean() > 0.97  # only nodes too close to a wall for any certified edge are cut off
+    across = ok & (np.sign(a[:, 0]) != np.sign(b[:, 0])) & (np.abs(a[:, 0]) > 0.05) & (np.abs(b[:, 0]) > 0.05)
+    assert across.sum() > 1000
+    # a path across passes x = 0 in the door, y in [0.3, 0.5] (unit coordinates): no graph
+    # path is shorter than the shortest through the door
+    door = np.stack([np.zeros(41), np.linspace(0.3, 0.5, 41)], axis=1)
+    via = (np.linalg.norm(a[across, None] - door[None], axis=-1)
+           + np.linalg.norm(b[across, None] - door[None], axis=-1)).min(axis=1)
+    assert np.all(t[across] >= via - 1e-4)
+    assert np.median(t[across] / via) < 1.05
+
+
+def test_unreachable_nodes_are_never_drawn():
+    # a full wall splits the box: half the pairs have no path
+    wall = Boxes(np.array([[0.5, 0.5]]), np.array([[0.04, 1.2]]))
+    robot = PointRobot(Scene(2, [0, 0], [1, 1], [wall]))
+    speed = SpeedField(robot, SpeedConfig(d_min=0.001, d_max=0.002), "generic")
+    rm = build_roadmap(robot, speed, RoadmapConfig(nodes=1500, neighbours=16, sources=10))
+    a, b, t = _pairs(rm)
+    same = np.sign(a[:, 0]) == np.sign(b[:, 0])
+    assert np.isinf(t[~same]).all() and np.isfinite(t[same]).mean() > 0.97
+    qa, qb, tg = rm.draw(500, torch.Generator().manual_seed(0))
+    assert len(tg) == 500 and torch.isfinite(tg).all() and (tg > 0).all()
+    assert torch.all(torch.sign(qa[:, 0]) == torch.sign(qb[:, 0]))
+    # either argument may hold the source
+    src = rm.nodes[rm.sources]
+    at_a = (qa[:, None] == src[None]).all(-1).any(-1)
+    at_b = (qb[:, None] == src[None]).all(-1).any(-1)
+    assert 0.3 < float(at_a.float().mean()) < 0.7 and bool((at_a | at_b).all())
+
+
+def test_slow_bands_cost_their_time():
+    # S* = d / d_max near the bounds: the same chord costs more near a wall than mid-box
+    robot, speed = _free(d_max=0.2)
+    rm = build_roadmap(robot, speed, RoadmapConfig(nodes=3000, neighbours=24, sources=40, seed=1))
+    a, b, t = _pairs(rm)
+    d = np.linalg.norm(a - b, axis=1)
+    mid = (np.abs(a).max(1) < 0.2) & (np.abs(b).max(1) < 0.2) & (d > 0.1)
+    assert mid.sum() > 50
+    ratio = t[mid] / d[mid]
+    assert np.all(ratio >= 1 - 1e-5) and np.median(ratio) < 1.04  # S* = 1 in the middle: the chord
+    edge = (np.abs(a[:, 1] + 0.45) < 0.02) & (np.abs(b[:, 1] + 0.45) < 0.02) & (d > 0.3)
+    assert edge.sum() > 5
+    # along y = -0.45, 0.05 from the wall (S* = 0.25): the chord's time or the climb to faster
+    # ground, either far above the chord's length
+    assert np.all(t[edge] > 1.3 * d[edge])
+
+
+def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path):
+    robot, speed = _free()
+    cfg = RoadmapConfig(nodes=600, neighbours=8, sources=5)
+    r1 = make_roadmap(robot, speed, cfg, str(tmp_path))
+    assert len(list(tmp_path.glob("roadmap-*.npz"))) == 1
+    # the loss term's settings do not make a new graph
+    r2 = make_roadmap(robot, speed, RoadmapConfig(nodes=600, neighbours=8, sources=5, weight=3.0, pairs=7),
+                      str(tmp_path))
+    assert len(list(tmp_path.glob("roadmap-*.npz"))) == 1
+    assert torch.equal(r1.times, r2.times) and torch.equal(r1.nodes, r2.nodes)
+    make_roadmap(robot, speed, RoadmapConfig(nodes=600, neighbours=8, sources=5, seed=1), str(tmp_path))
+    assert len(list(tmp_path.glob("roadmap-*.npz"))) == 2
+    # a damaged entry is rebuilt, not trusted
+    for f in tmp_path.glob("roadmap-*.npz"):
+        f.write_bytes(b"not a zip")
+    r3 = make_roadmap(robot, speed, cfg, str(tmp_path))
+    assert torch.equal(r3.times, r1.times)
+
+
+@pytest.mark.parametrize("text", ["nodes: -1", "nodes: 10\n  neighbours: 10", "nodes: 100\n  sources: 0",
+                                  "nodes: 100\n  edge_samples: 1", "nodes: 100\n  weight: -1",
+                                  "nodes: 2.5"])
+def test_config_refuses_roadmaps_that_cannot_work(tmp_path, text):
+    p = tmp_path / "c.yaml"
+    p.write_text("roadmap:\n  " + text + "\n")
+    with pytest.raises(ConfigError, match="roadmap"):
+        RunConfig.from_yaml(p)
+
+
+def test_roadmap_loss_is_the_mean_squared_gap():
+    class Half:
+        def __call__(self, qs, qg, ctx=None):
+            return 0.5 * (qs - qg).norm(dim=-1)
+
+    qa, qb = torch.zeros(4, 2), torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 0.0], [0.0, 4.0]])
+    t = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    assert float(roadmap_loss(Half(), qa, qb, t)) == pytest.approx((0.25 + 0 + 0.25 + 1.0) / 4)
+
+
+def test_training_with_a_roadmap_fits_its_anchors_and_logs_the_term(tmp_path):
+    # a wall with a door: the anchors carry the way round it, which the field must learn
+    wall = Boxes(np.array([[0.5, 0.4]]), np.array([[0.04, 0.8]]))
+    robot = PointRobot(Scene(2, [0, 0], [1, 1], [wall]))
+    speed = SpeedField(robot, SpeedConfig(d_min=0.005, d_max=0.01), "generic")
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=16, width=48, blocks=1, latent=64, sigma=0.5)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch, cfg.train.lr = 16, 256, 5, 3e-3
+    cfg.samples = SampleConfig(n_pairs=4000, cache_dir=str(tmp_path))
+    cfg.roadmap = RoadmapConfig(nodes=1500, neighbours=16, sources=40, pairs=256, weight=1.0)
+    samples = make_samples(robot, speed, cfg.samples)
+    model, records = train(robot, samples, cfg, tmp_path / "run", progress=False, speed=speed)
+    assert all(np.isfinite(r["roadmap"]) for r in records)
+    assert records[-1]["roadmap"] < 0.25 * records[0]["roadmap"]
+    rm = make_roadmap(robot, speed, cfg.roadmap, str(tmp_path))
+    qa, qb, tg = rm.draw(2000, torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        rel = float((model(qa, qb) - tg).abs().mean() / tg.mean())
+    assert rel < 0.15, rel
