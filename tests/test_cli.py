@@ -18,6 +18,7 @@ boxes:
 TINY = """model: {n_freq: 16, width: 32, blocks: 1, latent: 64}
 samples: {n_pairs: 3000}
 train: {batch_size: 256, steps_per_epoch: 4, lr: 0.003}
+roadmap: {nodes: 800, neighbours: 12, sources: 32, pairs: 256}
 """
 
 
@@ -36,7 +37,10 @@ def test_train_writes_a_complete_run(run, capsys):
     r = run / "run"
     for f in ("checkpoint.pt", "config.yaml", "log.jsonl", "run.json", "scene/scene.yaml"):
         assert (r / f).is_file(), f
-    assert len((r / "log.jsonl").read_text().splitlines()) == 3
+    log = [json.loads(line) for line in (r / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 3
+    # TINY's small roadmap: the anchors' term trains and is logged through the command line
+    assert all(np.isfinite(rec["roadmap"]) for rec in log)
     assert json.loads((r / "run.json").read_text())["epochs_run"] == 3
 
 

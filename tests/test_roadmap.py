@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ntrl_core.config import ConfigError, RunConfig
+from ntrl_core.config import ConfigError, RunConfig, defaults_for_kind
 from ntrl_core.losses import roadmap_loss
 from ntrl_core.model import ModelConfig
 from ntrl_core.roadmap import RoadmapConfig, build_roadmap, make_roadmap
@@ -161,3 +161,10 @@ def test_training_with_a_roadmap_fits_its_anchors_and_logs_the_term(tmp_path):
     with torch.no_grad():
         rel = float((model(qa, qb) - tg).abs().mean() / tg.mean())
     assert rel < 0.15, rel
+
+
+def test_mazes_train_with_anchors_by_default_and_other_kinds_without():
+    assert defaults_for_kind("maze", 2).roadmap.nodes == 20_000
+    for kind in ("c3d", "indoor", "generic", "arm"):
+        assert defaults_for_kind(kind, 3).roadmap.nodes == 0, kind
+    assert RunConfig().roadmap.nodes == 0
