@@ -39,7 +39,7 @@ class TrainConfig:
     #: give up a rollback after this many in a row and keep the epoch: when every epoch from the
     #: restored state jumps again, the jump is measured against a loss that was the lowest of
     #: noisy epochs, not caused by one bad step (a run with roadmap anchors sat at one state for
-    #: 140 epochs so; docs/RESULTS.md 3n). 0: never give up (the demo)
+    #: 150 of its 174 epochs so; docs/RESULTS.md 3n). 0: never give up (the demo)
     rollback_max_repeats: int = 5
     device: str = "cpu"
     threads: int | None = None  # None: all cores
