@@ -36,7 +36,7 @@ ntrl_trainer:
     out_dir: ntrl_runs
     # Scene kind for the training defaults (c3d: a point robot in a 3D box workspace).
     kind: c3d
-    # RunConfig overrides YAML (sections model, loss, speed, samples, train); '' = the kind's defaults.
+    # RunConfig overrides YAML (sections model, loss, speed, samples, train, roadmap); '' = the kind's defaults.
     run_config: ''
     # Epochs per training; 0 = the run config's (500). 200 take 2.5 min on a 2-core CPU (c3d, measured
     # 2026-12-16 with `ntrl train config/scenes/c3d_0.yaml --epochs 200`), less on a GPU.

@@ -62,7 +62,7 @@ class TrainerConfig:
     out_dir: str = "ntrl_runs"
     #: scene kind for the training defaults (ntrl_core.config.defaults_for_kind)
     kind: str = "c3d"
-    #: RunConfig overrides: a mapping of sections (model, loss, speed, samples, train) or a YAML path
+    #: RunConfig overrides: a mapping of sections (model, loss, speed, samples, train, roadmap) or a YAML path
     run_config: dict | str | None = None
     #: epochs per training (None = the run config's)
     epochs: int | None = None
