@@ -168,3 +168,36 @@ def test_mazes_train_with_anchors_by_default_and_other_kinds_without():
     for kind in ("c3d", "indoor", "generic", "arm"):
         assert defaults_for_kind(kind, 3).roadmap.nodes == 0, kind
     assert RunConfig().roadmap.nodes == 0
+
+
+def test_several_scenes_train_each_against_its_own_roadmap(tmp_path, monkeypatch):
+    """The generalising model: each scene's anchors come from its own roadmap and are fitted under
+    its own cloud's conditioning."""
+    import ntrl_core.train as tr
+
+    rng = np.random.default_rng(0)
+    robots, samples, clouds = [], [], []
+    for cx in (0.3, 0.7):
+        scene = Scene(2, [0, 0], [1, 1], [Boxes(np.array([[cx, 0.5]]), np.array([[0.1, 0.4]]))])
+        robot = PointRobot(scene)
+        robots.append(robot)
+        samples.append(make_samples(robot, SpeedField(robot, SpeedConfig(), "generic"),
+                                    SampleConfig(n_pairs=2000, cache_dir=str(tmp_path))))
+        clouds.append(torch.as_tensor(scene.surface_samples(256, rng), dtype=torch.float32))
+    seen = []
+    real = tr.roadmap_loss
+    monkeypatch.setattr(tr, "roadmap_loss", lambda m, qa, qb, t, ctx: seen.append((qa, ctx)) or real(m, qa, qb, t, ctx))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=16, width=32, blocks=1, latent=64, point_cloud=True, tokens=8, token_dim=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 3, 256, 2
+    cfg.samples.cache_dir = str(tmp_path)
+    cfg.roadmap = RoadmapConfig(nodes=600, neighbours=12, sources=16, pairs=128)
+    _, records = train(robots, samples, cfg, progress=False, cloud=clouds)
+    assert len(list(tmp_path.glob("roadmap-*.npz"))) == 2 and all(np.isfinite(r["roadmap"]) for r in records)
+    assert len(seen) == 3 * 2 * 2  # epochs x steps x scenes
+    # anchors alternate between the scenes, each under its own cloud's tokens, none in its box
+    for k, (qa, _) in enumerate(seen):
+        box_x = (0.3, 0.7)[k % 2] - 0.5  # unit coordinates of that scene's box centre
+        inside = (torch.abs(qa[:, 0] - box_x) < 0.05) & (torch.abs(qa[:, 1]) < 0.2)
+        assert not bool(inside.any())
+    assert all(not torch.equal(seen[k][1], seen[k + 1][1]) for k in range(0, len(seen), 2))
