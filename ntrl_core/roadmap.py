@@ -24,6 +24,7 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
+from tqdm.auto import tqdm
 
 from .robot import Robot, lipschitz_bound
 from .samples import default_cache_dir, geometry_fingerprint, prune_cache
@@ -86,8 +87,10 @@ def _free_nodes(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
     return q[:n]
 
 
-def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: int = 50_000) -> Roadmap:
-    """The roadmap of ``cfg`` (nodes > 0) over robot's free space, S* from ``speed``."""
+def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: int = 50_000,
+                  progress: bool = False) -> Roadmap:
+    """The roadmap of ``cfg`` (nodes > 0) over robot's free space, S* from ``speed``. progress: a
+    bar over the edge checks (20-50 s for a maze's default roadmap on a 2-core CPU)."""
     if cfg.nodes <= cfg.neighbours or cfg.edge_samples < 2 or cfg.sources < 1:
         raise ValueError("roadmap: need nodes > neighbours, edge_samples >= 2 and sources >= 1")
     rng = np.random.default_rng(cfg.seed)
@@ -98,7 +101,7 @@ def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: in
     s = np.linspace(0.0, 1.0, cfg.edge_samples)
     L = lipschitz_bound(robot)
     cost = np.full(len(i), np.inf)
-    for lo in range(0, len(i), chunk):
+    for lo in tqdm(range(0, len(i), chunk), desc="roadmap edges", disable=not progress, leave=False):
         e = slice(lo, lo + chunk)
         a, d = nodes[i[e]], nodes[j[e]] - nodes[i[e]]
         pts = a[:, None, :] + s[None, :, None] * d[:, None, :]
@@ -119,7 +122,7 @@ def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: in
 
 
 def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir: str | None = None,
-                 cache_max_mb: float = 1024.0) -> Roadmap:
+                 cache_max_mb: float = 1024.0, progress: bool = False) -> Roadmap:
     """build_roadmap, from the sample cache when the same geometry, speed and settings were built before."""
     graph_keys = {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs")}
     key_src = json.dumps({"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg), "roadmap": graph_keys},
@@ -133,7 +136,7 @@ def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir:
             return Roadmap(z["nodes"], z["sources"], z["times"])
         except (OSError, ValueError, KeyError):
             pass  # a damaged entry is rebuilt
-    rm = build_roadmap(robot, speed, cfg)
+    rm = build_roadmap(robot, speed, cfg, progress=progress)
     try:
         cache.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two runs may build it at once

@@ -165,8 +165,10 @@ def train(
         seen = [d.rows(slice(0, tc.val_pairs)) for d in datas]
     gen = torch.Generator(device="cpu").manual_seed(tc.seed)
     rc = cfg.roadmap
+    if rc.nodes and not all(isinstance(sp, SpeedField) for sp in speeds):
+        raise ValueError("roadmap anchors need SpeedField speeds (their edges are costed from the clearance)")
     # on the host: each step draws its anchors there and moves them
-    roadmaps = ([make_roadmap(r, sp, rc, cfg.samples.cache_dir, cfg.samples.cache_max_mb)
+    roadmaps = ([make_roadmap(r, sp, rc, cfg.samples.cache_dir, cfg.samples.cache_max_mb, progress)
                  for r, sp in zip(robots, speeds, strict=True)] if rc.nodes else [None] * len(robots))
     draws = [PairDraw(len(d), tc.priority, tc.priority_uniform, gen) for d in datas]
 

@@ -201,3 +201,17 @@ def test_several_scenes_train_each_against_its_own_roadmap(tmp_path, monkeypatch
         inside = (torch.abs(qa[:, 0] - box_x) < 0.05) & (torch.abs(qa[:, 1]) < 0.2)
         assert not bool(inside.any())
     assert all(not torch.equal(seen[k][1], seen[k + 1][1]) for k in range(0, len(seen), 2))
+
+
+def test_anchors_need_a_speed_field_not_just_any_callable(tmp_path):
+    robot, speed = _free()
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size = 1, 64
+    cfg.samples = SampleConfig(n_pairs=500, cache_dir=str(tmp_path))
+    cfg.roadmap = RoadmapConfig(nodes=300, neighbours=8, sources=4)
+    samples = make_samples(robot, speed, cfg.samples)
+    with pytest.raises(ValueError, match="SpeedField"):
+        train(robot, samples, cfg, progress=False, speed=lambda q: torch.ones(len(q)))
+    _, records = train(robot, samples, cfg, progress=False, speed=speed)
+    assert np.isfinite(records[0]["roadmap"])
