@@ -129,6 +129,8 @@ def train(
     log.jsonl as it goes. ``evaluator(model)`` -> {"rel_error": ...} runs every eval_every epochs.
     ``speed``: each scene's S* (loss.td_cost "path" evaluates it along the TD steps); None: built
     from cfg.speed and the robot's scene kind.
+    cfg.roadmap.nodes > 0: each step also fits T to anchors from each scene's roadmap (roadmap.py;
+    built before the first epoch, or read from the sample cache).
     """
     cfg.check()  # a config built in code, not loaded, has not been checked yet
     tc = cfg.train
@@ -220,10 +222,10 @@ def train(
                         draw.update(idx, s_parts.pop("per_pair"))
                     if rm is not None:
                         qa, qb, tg = rm.draw(rc.pairs, gen)
-                    if rm is not None and len(tg):
-                        lg = roadmap_loss(model, qa.to(device), qb.to(device), tg.to(device), ctx)
-                        s_loss = s_loss + rc.weight * lg
-                        s_parts["roadmap"] = lg.detach()
+                        if len(tg):  # (a nearly disconnected roadmap may draw none)
+                            lg = roadmap_loss(model, qa.to(device), qb.to(device), tg.to(device), ctx)
+                            s_loss = s_loss + rc.weight * lg
+                            s_parts["roadmap"] = lg.detach()
                     loss = loss + s_loss / len(datas)
                     for k, v in s_parts.items():
                         parts[k] = parts.get(k, 0.0) + v / len(datas)
