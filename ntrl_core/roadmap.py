@@ -13,11 +13,7 @@ points together directly (3n: 9.3 -> 1.5 % on maze_a in ten minutes).
 """
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,7 +23,8 @@ from scipy.spatial import cKDTree
 from tqdm.auto import tqdm
 
 from .robot import Robot, lipschitz_bound
-from .samples import default_cache_dir, geometry_fingerprint, prune_cache
+from .samples import cached_arrays, geometry_fingerprint
+from .scene.base import sample_free_uniform
 from .speed import SpeedField
 
 
@@ -72,21 +69,6 @@ class Roadmap:
         return qa, qb, t
 
 
-def _free_nodes(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
-    out, have = [], 0
-    for _ in range(200):
-        q = rng.uniform(robot.lower, robot.upper, size=(max(2 * (n - have), 4096), robot.dof))
-        q = q[robot.exact_clearance(q) > 0]
-        out.append(q)
-        have += len(q)
-        if have >= n:
-            break
-    q = np.concatenate(out)
-    if len(q) < n:
-        raise ValueError(f"roadmap: found only {len(q)} free configurations of {n} wanted")
-    return q[:n]
-
-
 def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: int = 50_000,
                   progress: bool = False) -> Roadmap:
     """The roadmap of ``cfg`` (nodes > 0) over robot's free space, S* from ``speed``. progress: a
@@ -94,7 +76,9 @@ def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: in
     if cfg.nodes <= cfg.neighbours or cfg.edge_samples < 2 or cfg.sources < 1:
         raise ValueError("roadmap: need nodes > neighbours, edge_samples >= 2 and sources >= 1")
     rng = np.random.default_rng(cfg.seed)
-    nodes = _free_nodes(robot, cfg.nodes, rng)
+    # (drawn 2x what is missing per round, at least 4096: the draw the measured roadmaps had)
+    nodes = sample_free_uniform(robot.lower, robot.upper, robot.exact_clearance, cfg.nodes, rng, oversample=2,
+                                min_batch=4096, tries=200)
     dist, nb = cKDTree(nodes).query(nodes, cfg.neighbours + 1)
     i = np.repeat(np.arange(len(nodes)), cfg.neighbours)
     j, length = nb[:, 1:].ravel(), dist[:, 1:].ravel()
@@ -123,26 +107,14 @@ def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: in
 
 def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir: str | None = None,
                  cache_max_mb: float = 1024.0, progress: bool = False) -> Roadmap:
-    """build_roadmap, from the sample cache when the same geometry, speed and settings were built before."""
-    graph_keys = {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs")}
-    key_src = json.dumps({"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg), "roadmap": graph_keys},
-                         sort_keys=True)
-    key = hashlib.sha256(key_src.encode()).hexdigest()[:20]
-    cache = Path(cache_dir) if cache_dir else default_cache_dir()
-    path = cache / f"roadmap-{key}.npz"
-    if path.exists():
-        try:
-            z = np.load(path)
-            return Roadmap(z["nodes"], z["sources"], z["times"])
-        except (OSError, ValueError, KeyError):
-            pass  # a damaged entry is rebuilt
-    rm = build_roadmap(robot, speed, cfg, progress=progress)
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two runs may build it at once
-        np.savez(tmp, nodes=rm.nodes.numpy(), sources=rm.sources.numpy(), times=rm.times.numpy())
-        os.replace(tmp, path)
-        prune_cache(cache, cache_max_mb, keep=path)
-    except OSError:
-        pass  # caching is an optimisation only
-    return rm
+    """build_roadmap, from the sample cache when the same geometry, speed and graph settings were
+    built before (the loss term's weight and pairs do not change the graph)."""
+    key = {"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
+           "roadmap": {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs")}}
+
+    def build() -> dict[str, np.ndarray]:
+        rm = build_roadmap(robot, speed, cfg, progress=progress)
+        return {"nodes": rm.nodes.numpy(), "sources": rm.sources.numpy(), "times": rm.times.numpy()}
+
+    z = cached_arrays("roadmap", key, ("nodes", "sources", "times"), build, cache_dir, cache_max_mb)
+    return Roadmap(z["nodes"], z["sources"], z["times"])

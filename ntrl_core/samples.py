@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -117,22 +118,48 @@ def prune_cache(cache: Path, max_mb: float, keep: Path | None = None) -> list[Pa
     return gone
 
 
-def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
-    """All n_pairs training pairs (float32 tensors), from the cache when present."""
-    key_src = json.dumps({"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
-                          "samples": {k: v for k, v in asdict(cfg).items() if not k.startswith("cache_")}},
-                         sort_keys=True)
-    key = hashlib.sha256(key_src.encode()).hexdigest()[:20]
-    cache = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir()
-    path = cache / f"samples-{key}.npz"
+BATCH_FIELDS = ("qs", "qg", "ss", "sg", "ns", "ng")
+
+
+def cached_arrays(prefix: str, key: dict, names: Sequence[str], build: Callable[[], dict[str, np.ndarray]],
+                  cache_dir: str | None = None, cache_max_mb: float = 1024.0) -> dict[str, np.ndarray]:
+    """The arrays ``names`` that ``build()`` makes, kept in the cache as PREFIX-<hash of key>.npz:
+    read back when present (and marked recently used, so pruning spares it), built again when
+    missing or damaged, then stored and the cache pruned to cache_max_mb. key: what the arrays
+    depend on (JSON-serialisable); cache_dir None: $NTRL_CACHE or ~/.cache/ntrl."""
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+    cache = Path(cache_dir) if cache_dir else default_cache_dir()
+    path = cache / f"{prefix}-{digest}.npz"
     if path.exists():
         try:
-            z = np.load(path)
-            batch = Batch(*(torch.from_numpy(z[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+            with np.load(path) as z:
+                arrays = {k: z[k] for k in names}
             os.utime(path)  # recently used: the last to be pruned
-            return batch
+            return arrays
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache entry is simply rebuilt
+    arrays = build()
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two runs may build the same entry at once
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+        prune_cache(cache, cache_max_mb, keep=path)
+    except OSError:
+        pass  # caching is an optimisation; a read-only home must not stop training
+    return arrays
+
+
+def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
+    """All n_pairs training pairs (float32 tensors), from the cache when present."""
+    key = {"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
+           "samples": {k: v for k, v in asdict(cfg).items() if not k.startswith("cache_")}}
+    arrays = cached_arrays("samples", key, BATCH_FIELDS, lambda: _draw_pairs(robot, speed, cfg), cfg.cache_dir,
+                           cfg.cache_max_mb)
+    return Batch(*(torch.from_numpy(arrays[k]) for k in BATCH_FIELDS))
+
+
+def _draw_pairs(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(cfg.seed)
     lo, hi = robot.lower, robot.upper
     n_near = int(round(cfg.near_fraction * cfg.n_pairs))
@@ -152,13 +179,4 @@ def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
             ns.append(n.numpy())
         arrays["s" + name] = np.concatenate(ss)
         arrays["n" + name] = np.concatenate(ns)
-    arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two runs may build the same entry at once
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-        prune_cache(cache, cfg.cache_max_mb, keep=path)
-    except OSError:
-        pass  # caching is an optimisation; a read-only home must not stop training
-    return Batch(*(torch.from_numpy(arrays[k]) for k in ("qs", "qg", "ss", "sg", "ns", "ng")))
+    return {k: v.astype(np.float32) for k, v in arrays.items()}

@@ -103,14 +103,24 @@ def test_slow_bands_cost_their_time():
     assert np.all(t[edge] > 1.3 * d[edge])
 
 
-def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path):
+def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path, monkeypatch):
+    import os
+
+    import ntrl_core.roadmap as roadmap
+
+    builds = []
+    real = roadmap.build_roadmap
+    monkeypatch.setattr(roadmap, "build_roadmap", lambda *a, **k: builds.append(1) or real(*a, **k))
     robot, speed = _free()
     cfg = RoadmapConfig(nodes=600, neighbours=8, sources=5)
     r1 = make_roadmap(robot, speed, cfg, str(tmp_path))
-    assert len(list(tmp_path.glob("roadmap-*.npz"))) == 1
-    # the loss term's settings do not make a new graph
+    (entry,) = tmp_path.glob("roadmap-*.npz")
+    os.utime(entry, (1.0, 1.0))
+    # the loss term's settings do not make a new graph: read back, not built, and marked recently
+    # used so that the cache's pruning spares it
     r2 = make_roadmap(robot, speed, RoadmapConfig(nodes=600, neighbours=8, sources=5, weight=3.0, pairs=7),
                       str(tmp_path))
+    assert len(builds) == 1 and entry.stat().st_mtime > 1e9
     assert len(list(tmp_path.glob("roadmap-*.npz"))) == 1
     assert torch.equal(r1.times, r2.times) and torch.equal(r1.nodes, r2.nodes)
     make_roadmap(robot, speed, RoadmapConfig(nodes=600, neighbours=8, sources=5, seed=1), str(tmp_path))
@@ -119,7 +129,7 @@ def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path):
     for f in tmp_path.glob("roadmap-*.npz"):
         f.write_bytes(b"not a zip")
     r3 = make_roadmap(robot, speed, cfg, str(tmp_path))
-    assert torch.equal(r3.times, r1.times)
+    assert torch.equal(r3.times, r1.times) and len(builds) == 3
 
 
 @pytest.mark.parametrize("text", ["nodes: -1", "nodes: 10\n  neighbours: 10", "nodes: 100\n  sources: 0",
@@ -156,11 +166,17 @@ def test_training_with_a_roadmap_fits_its_anchors_and_logs_the_term(tmp_path):
     model, records = train(robot, samples, cfg, tmp_path / "run", progress=False, speed=speed)
     assert all(np.isfinite(r["roadmap"]) for r in records)
     assert records[-1]["roadmap"] < 0.25 * records[0]["roadmap"]
+    # the same run with the term weighted 0 (still logged, never trained): the anchors' fit is
+    # the term's doing, not the other terms'
+    cfg.roadmap = RoadmapConfig(nodes=1500, neighbours=16, sources=40, pairs=256, weight=0.0)
+    plain, plain_records = train(robot, samples, cfg, tmp_path / "plain", progress=False, speed=speed)
+    assert records[-1]["roadmap"] < 0.5 * plain_records[-1]["roadmap"]
     rm = make_roadmap(robot, speed, cfg.roadmap, str(tmp_path))
     qa, qb, tg = rm.draw(2000, torch.Generator().manual_seed(5))
     with torch.no_grad():
         rel = float((model(qa, qb) - tg).abs().mean() / tg.mean())
-    assert rel < 0.15, rel
+        rel_plain = float((plain(qa, qb) - tg).abs().mean() / tg.mean())
+    assert rel < 0.15 and rel < 0.7 * rel_plain, (rel, rel_plain)
 
 
 def test_mazes_train_with_anchors_by_default_and_other_kinds_without():

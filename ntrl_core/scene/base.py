@@ -7,6 +7,7 @@ in scene units. Obstacles themselves keep their geometry in scene units.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -46,6 +47,24 @@ def query_workers(n: int) -> int:
 
 class SceneError(ValueError):
     """A scene file or scene description is malformed (message is meant for the user)."""
+
+
+def sample_free_uniform(lower: np.ndarray, upper: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray], n: int,
+                        rng: np.random.Generator, margin: float = 0.0, oversample: int = 4, min_batch: int = 64,
+                        tries: int = 1000) -> np.ndarray:
+    """n points drawn uniformly in the box [lower, upper] where clearance(q (m, dim)) -> (m,) is
+    above margin: (n, dim). Each round draws oversample times the points still missing (at least
+    min_batch); SceneError after ``tries`` rounds (a space that looks fully occupied)."""
+    out: list[np.ndarray] = []
+    have = 0
+    for _ in range(tries):
+        u = rng.uniform(lower, upper, size=(max(oversample * (n - have), min_batch), len(lower)))
+        u = u[clearance(u) > margin]
+        out.append(u)
+        have += len(u)
+        if have >= n:
+            return np.concatenate(out)[:n]
+    raise SceneError(f"could not sample {n} free points ({have} found): the space looks fully occupied")
 
 
 @runtime_checkable
@@ -206,13 +225,4 @@ class Scene:
 
     def sample_free(self, n: int, rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
         """n uniform collision-free points (exact clearance > margin), unit coordinates."""
-        out: list[np.ndarray] = []
-        have = 0
-        for _ in range(1000):
-            u = rng.uniform(self.unit_lower, self.unit_upper, size=(max(4 * (n - have), 64), self.dim))
-            u = u[self.exact_clearance(u) > margin]
-            out.append(u)
-            have += len(u)
-            if have >= n:
-                return np.concatenate(out)[:n]
-        raise SceneError("could not sample free points: the scene looks fully occupied")
+        return sample_free_uniform(self.unit_lower, self.unit_upper, self.exact_clearance, n, rng, margin)
