@@ -219,9 +219,11 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             f1 = model.embed(torch.cat([qs1, qg1]), ctx)
             ts1 = model.time_from_embeddings(qs1, batch.qg, f1[:b], fg.detach())
             tg1 = model.time_from_embeddings(batch.qs, qg1, fs.detach(), f1[b:])
-            # both ends in one call: for "path" that is one clearance evaluation per step
-            cost_s, cost_g = _step_cost(torch.cat([batch.qs, batch.qg]), torch.cat([qs1, qg1]),
-                                        torch.cat([batch.ss, batch.sg]), h, cfg, speed).split(b)
+            # both ends in one call: for "path" that is one clearance evaluation per step;
+            # each step costs its own length, since one clamped at the bounds is shorter than h
+            q0, q1 = torch.cat([batch.qs, batch.qg]), torch.cat([qs1, qg1])
+            cost_s, cost_g = _step_cost(q0, q1, torch.cat([batch.ss, batch.sg]), (q1 - q0).norm(dim=-1),
+                                        cfg, speed).split(b)
             # a step that would overshoot the other end teaches nothing sound
             ms, mg = (t > cost_s).float(), (t > cost_g).float()
         ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2

@@ -105,11 +105,16 @@ def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: in
     return Roadmap(nodes.astype(np.float32), sources, times)
 
 
+#: part of every roadmap cache key: raise it whenever build_roadmap would build another graph or
+#: other times from the same settings
+ROADMAP_BUILDER = 1
+
+
 def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir: str | None = None,
                  cache_max_mb: float = 1024.0, progress: bool = False) -> Roadmap:
     """build_roadmap, from the sample cache when the same geometry, speed and graph settings were
     built before (the loss term's weight and pairs do not change the graph)."""
-    key = {"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
+    key = {"builder": ROADMAP_BUILDER, "geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
            "roadmap": {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs")}}
 
     def build() -> dict[str, np.ndarray]:

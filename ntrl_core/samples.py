@@ -150,9 +150,14 @@ def cached_arrays(prefix: str, key: dict, names: Sequence[str], build: Callable[
     return arrays
 
 
+#: part of every sample cache key: raise it whenever _draw_pairs would draw other pairs from the
+#: same settings, so that no run trains on an older builder's entries
+SAMPLES_BUILDER = 1
+
+
 def make_samples(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> Batch:
     """All n_pairs training pairs (float32 tensors), from the cache when present."""
-    key = {"geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
+    key = {"builder": SAMPLES_BUILDER, "geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
            "samples": {k: v for k, v in asdict(cfg).items() if not k.startswith("cache_")}}
     arrays = cached_arrays("samples", key, BATCH_FIELDS, lambda: _draw_pairs(robot, speed, cfg), cfg.cache_dir,
                            cfg.cache_max_mb)

@@ -144,6 +144,35 @@ def test_rollout_td_sees_a_spurious_valley_from_farther_than_the_one_step_td():
     assert torch.equal(st["per_pair"][near], n["per_pair"][near])
 
 
+class Slope(ScaledEuclid):
+    """A stand-in field T = 2 - x_s + x_g, whose descent at each end points out through a wall of
+    the box when the start sits on the upper x bound and the goal on the lower."""
+
+    def __init__(self) -> None:
+        super().__init__(1.0)
+
+    def time_from_embeddings(self, qs, qg, fs, fg):
+        return 2.0 - fs[:, 0] + fg[:, 0]
+
+    def time_grad_embed(self, qs, qg, ctx=None):
+        e = torch.zeros_like(qs)
+        e[:, 0] = 1.0
+        return self.time_from_embeddings(qs, qg, qs, qg), -e, e, qs, qg
+
+
+@pytest.mark.parametrize("td_cost", ["start", "path"])
+def test_a_td_step_clamped_at_the_bounds_costs_only_the_length_it_moved(td_cost):
+    b = _free_batch(64)
+    qs, qg = b.qs.clone(), b.qg.clone()
+    qs[:32, 0], qg[:32, 0] = 0.5, -0.5  # on the walls: the steps cannot move at all
+    qs[32:, 0], qg[32:, 0] = 0.49, -0.49  # half a step from them: a clamped half step
+    batch = Batch(qs, qg, b.ss, b.sg, b.ns, b.ng)
+    cfg = LossConfig(eikonal=False, normal=False, causality=False, td_cost=td_cost)
+    _, logs = ntrl_loss(Slope(), batch, cfg, LO, HI, speed=_ones)
+    # charging the full h = 0.02 would leave a residual of 0.02 or 0.01 at each end
+    assert float(logs["td"]) < 1e-20
+
+
 def test_wrong_speed_is_penalised_by_eikonal_and_td():
     _, logs = ntrl_loss(ScaledEuclid(2.0), _free_batch(), LossConfig(normal=False), LO, HI)
     # sqrt(S* |grad T|) = sqrt(2): (sqrt 2 - 1)^2 at both ends
@@ -323,7 +352,9 @@ def test_sample_cache_keeps_the_recently_used_within_its_size(tmp_path):
     assert len(list(tmp_path.glob("samples-*.npz"))) == 1
 
 
-def test_samples_are_cached_and_repeatable(tmp_path):
+def test_samples_are_cached_and_repeatable(tmp_path, monkeypatch):
+    import ntrl_core.samples as samples
+
     scene = Scene(2, [0, 0], [1, 1])
     robot = PointRobot(scene)
     speed = SpeedField(robot, SpeedConfig(), "maze")
@@ -332,6 +363,11 @@ def test_samples_are_cached_and_repeatable(tmp_path):
     assert len(list(tmp_path.glob("samples-*.npz"))) == 1
     b = make_samples(robot, speed, cfg)
     assert torch.equal(a.qs, b.qs) and torch.equal(a.ns, b.ns)
+    assert len(list(tmp_path.glob("samples-*.npz"))) == 1
+    # a changed builder never reads an older builder's entry
+    monkeypatch.setattr(samples, "SAMPLES_BUILDER", samples.SAMPLES_BUILDER + 1)
+    make_samples(robot, speed, cfg)
+    assert len(list(tmp_path.glob("samples-*.npz"))) == 2
     lo, hi = torch.tensor(robot.lower, dtype=torch.float32), torch.tensor(robot.upper, dtype=torch.float32)
     assert torch.all(a.qg >= lo - 1e-6) and torch.all(a.qg <= hi + 1e-6)
     # near-obstacle share: walls are obstacles, so about half the starts lie in the band

@@ -130,6 +130,10 @@ def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path, monk
         f.write_bytes(b"not a zip")
     r3 = make_roadmap(robot, speed, cfg, str(tmp_path))
     assert torch.equal(r3.times, r1.times) and len(builds) == 3
+    # a changed builder never reads an older builder's entry
+    monkeypatch.setattr(roadmap, "ROADMAP_BUILDER", roadmap.ROADMAP_BUILDER + 1)
+    make_roadmap(robot, speed, cfg, str(tmp_path))
+    assert len(builds) == 4
 
 
 @pytest.mark.parametrize("text", ["nodes: -1", "nodes: 10\n  neighbours: 10", "nodes: 100\n  sources: 0",
