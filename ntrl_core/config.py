@@ -206,9 +206,11 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)
         cfg.samples.n_pairs = 1_000_000
+    if kind in ("maze", "c3d", "indoor"):
         # anchors from a roadmap of the free space: the local terms alone leave whole branches
         # at the wrong level (maze_a 9.3 % after ten minutes against converged fast marching);
-        # with them, 1.5-2.0 % on all three mazes (docs/RESULTS.md 3n)
+        # with them, 1.5-2.0 % on all three mazes (docs/RESULTS.md 3n), and in 3D 150 epochs
+        # reach 5-6 % where they reach 7-22 % without (docs/RESULTS.md 3o)
         cfg.roadmap = RoadmapConfig(nodes=20_000)
     if kind == "arm":
         cfg.model.sigma = 0.2

@@ -183,9 +183,11 @@ def test_training_with_a_roadmap_fits_its_anchors_and_logs_the_term(tmp_path):
     assert rel < 0.15 and rel < 0.7 * rel_plain, (rel, rel_plain)
 
 
-def test_mazes_train_with_anchors_by_default_and_other_kinds_without():
+def test_measured_kinds_train_with_anchors_by_default_and_other_kinds_without():
     assert defaults_for_kind("maze", 2).roadmap.nodes == 20_000
-    for kind in ("c3d", "indoor", "generic", "arm"):
+    for kind in ("c3d", "indoor"):
+        assert defaults_for_kind(kind, 3).roadmap.nodes == 20_000, kind
+    for kind in ("generic", "arm"):
         assert defaults_for_kind(kind, 3).roadmap.nodes == 0, kind
     assert RunConfig().roadmap.nodes == 0
 

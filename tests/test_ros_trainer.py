@@ -34,6 +34,14 @@ def config(tmp_path, **kw):
     return TrainerConfig(**base)
 
 
+def test_sensed_clouds_train_without_roadmap_anchors_unless_the_run_config_asks(tmp_path):
+    # the scene kind's defaults have them (c3d), but a cloud's roadmap costs more than a retraining
+    assert TrainerLogic(config(tmp_path)).run_config().roadmap.nodes == 0
+    asked = config(tmp_path, run_config={**TINY, "roadmap": {"nodes": 500, "neighbours": 8}})
+    rc = TrainerLogic(asked).run_config().roadmap
+    assert rc.nodes == 500 and rc.neighbours == 8
+
+
 class FakeTrainer(TrainerLogic):
     """Training replaced by a wait on an event, to test the bookkeeping fast."""
 

@@ -4,6 +4,13 @@ model:
   n_freq: 128
   sigma: 1.0
   truncate: 2.0
+  sigma_high: 0.0
+  high_share: 0.25
+  grid_levels: 0
+  grid_features: 2
+  grid_min_res: 16
+  grid_max_res: 256
+  grid_table_size: 262144
   width: 128
   blocks: 2
   latent: 256
@@ -20,12 +27,24 @@ loss:
   normal: true
   causality: true
   w_eikonal: 0.01
-  w_td: 0.001
+  w_td: 0.003
   w_normal: 0.001
   lambda_c: 0.5
   td_step: 0.02
+  td_cost: path
+  td_points: 5
   viscosity: 0.0
+  semiconcave: false
+  w_semiconcave: 0.1
+  semiconcave_tol: 0.3
+  semiconcave_step: 0.01
   normal_offset: 1.001
+  rollout_steps: 0
+  rollout_step: null
+  rollout_share: 0.25
+  w_rollout: 0.003
+  rollout_huber: null
+  rollout_stalls_only: false
 speed:
   d_min: null
   d_max: null
@@ -42,7 +61,7 @@ train:
   epochs: 150
   batch_size: 2000
   steps_per_epoch: 5
-  lr: 0.001
+  lr: 0.004
   lr_schedule: cosine
   lr_final_ratio: 0.05
   weight_decay: 0.1
@@ -50,11 +69,27 @@ train:
   rollback: true
   rollback_ratio: 1.2
   rollback_keep: 5
+  rollback_max_repeats: 5
   device: cpu
   threads: 1
   compile: false
+  input_grad: auto
   seed: 0
   eval_every: 50
   eval_grid: 48
+  eval_ref_grid: 128
   target_rel_error: null
   time_budget_s: null
+  val_pairs: 0
+  priority: 0.0
+  priority_uniform: 0.5
+  wall_speed_start: null
+  wall_speed_until: 0.5
+roadmap:
+  nodes: 20000
+  neighbours: 64
+  sources: 512
+  edge_samples: 9
+  weight: 1.0
+  pairs: 2000
+  seed: 0
