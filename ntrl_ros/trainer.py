@@ -210,7 +210,7 @@ class TrainerLogic:
 
         c = self.config
         cfg = defaults_for_kind(c.kind, 3)
-        # no roadmap anchors unless run_config asks: on a sensed cloud the roadmap's 10M clearance
+        # no roadmap anchors unless run_config asks: on a sensed cloud the roadmap's millions of clearance
         # samples take ~40 s per new cloud, longer than a warm-started retraining, and their gain
         # is measured on exact scenes only (docs/RESULTS.md 3o)
         cfg.roadmap.nodes = 0
