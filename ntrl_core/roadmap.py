@@ -72,7 +72,7 @@ class Roadmap:
 def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: int = 50_000,
                   progress: bool = False) -> Roadmap:
     """The roadmap of ``cfg`` (nodes > 0) over robot's free space, S* from ``speed``. progress: a
-    bar over the edge checks (20-50 s for a maze's default roadmap on a 2-core CPU)."""
+    bar over the edge checks (15 s for a maze's default roadmap on a quiet 2-core CPU, RESULTS 3o)."""
     if cfg.nodes <= cfg.neighbours or cfg.edge_samples < 2 or cfg.sources < 1:
         raise ValueError("roadmap: need nodes > neighbours, edge_samples >= 2 and sources >= 1")
     rng = np.random.default_rng(cfg.seed)
@@ -82,6 +82,11 @@ def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: in
     dist, nb = cKDTree(nodes).query(nodes, cfg.neighbours + 1)
     i = np.repeat(np.arange(len(nodes)), cfg.neighbours)
     j, length = nb[:, 1:].ravel(), dist[:, 1:].ravel()
+    # two nodes that are each other's neighbours share one edge: certify and cost it once
+    # (the graph is undirected, and the certificate and the cost are the same either way)
+    lo_, hi_ = np.minimum(i, j), np.maximum(i, j)
+    _, first = np.unique(lo_ * len(nodes) + hi_, return_index=True)
+    i, j, length = lo_[first], hi_[first], length[first]
     s = np.linspace(0.0, 1.0, cfg.edge_samples)
     L = lipschitz_bound(robot)
     cost = np.full(len(i), np.inf)

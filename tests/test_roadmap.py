@@ -103,6 +103,25 @@ def test_slow_bands_cost_their_time():
     assert np.all(t[edge] > 1.3 * d[edge])
 
 
+def test_an_edge_between_mutual_neighbours_is_certified_once(monkeypatch):
+    from scipy.spatial import cKDTree
+
+    import ntrl_core.roadmap as roadmap
+
+    robot, speed = _free()
+    nodes = np.random.default_rng(3).uniform(0.05, 0.95, size=(400, 2)) - 0.5
+    monkeypatch.setattr(roadmap, "sample_free_uniform", lambda *a, **k: nodes)  # no clearance calls there
+    seen = []
+    real = robot.exact_clearance
+    monkeypatch.setattr(robot, "exact_clearance", lambda q: seen.append(len(q)) or real(q))
+    cfg = RoadmapConfig(nodes=400, neighbours=8, sources=5, edge_samples=5)
+    build_roadmap(robot, speed, cfg)
+    _, nb = cKDTree(nodes).query(nodes, cfg.neighbours + 1)
+    edges = {frozenset((a, int(b))) for a, row in enumerate(nb) for b in row[1:]}
+    assert len(edges) < 400 * 8  # mutual neighbours exist, so counting each once matters
+    assert sum(seen) == cfg.edge_samples * len(edges)
+
+
 def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path, monkeypatch):
     import os
 
