@@ -46,9 +46,12 @@ class MPPIConfig:
     """
 
     samples: int = 32  # K
-    #: 3 instead of the demo's 5: with the long steps below, 9-16 % less time indoors and 3-5 %
-    #: less on c3d_4 than either change alone (docs/RESULTS.md 2i)
-    horizon: int = 3  # H
+    #: 1 instead of the demo's 5: each rollout is one certified step scored by T beyond it (the
+    #: cost-to-go is the terminal value). Against horizon 3, once a refused step takes a covered
+    #: rollout step (rollout_fallback), 0.86-0.89x the median time indoors, 0.98-0.99x on C3D,
+    #: paths as long, every problem solved (docs/RESULTS.md 2l; before that fallback, horizon 1
+    #: took more iterations, 2i)
+    horizon: int = 1  # H
     #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration;
     #: an applied step longer than the clearance is certified by clearance samples along it.
     #: 1.8 and 0.15 instead of 0.9 and 0.1: c3d_0 7.6 -> 4.2 iterations per problem, paths as
