@@ -389,8 +389,47 @@ def test_shortcut_keeps_validity_around_disc(seed) -> None:
     assert validate_path(rob, out).valid
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000))
+def test_all_pairs_pass_is_valid_and_no_longer_than_greedy(seed) -> None:
+    # the shortest polyline over the clear vertex pairs: the greedy pass's polyline is one of
+    # those, so it can only be shorter; and every new segment is certified
+    from ntrl_core.planners.shortcut import _all_pairs, _greedy
+
+    rob = disc_robot()
+    rng = np.random.default_rng(seed)
+    a0 = rng.uniform(0, 2 * np.pi)
+    ang = np.linspace(a0, a0 + rng.uniform(0.5, 1.8) * np.pi, int(rng.integers(3, 16)))
+    rad = rng.uniform(0.17, 0.45, len(ang))
+    path = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+    if not validate_path(rob, path).valid:
+        return
+    cfg = ShortcutConfig()
+    best, greedy = _all_pairs(rob, path, cfg), _greedy(rob, path, cfg)
+    np.testing.assert_array_equal(best[[0, -1]], path[[0, -1]])
+    assert validate_path(rob, best).valid
+    assert path_length(best) <= path_length(greedy) + 1e-12
+    # its vertices are the input's, in order
+    pos = [int(np.nonzero((path == v).all(axis=1))[0][0]) for v in best]
+    assert pos == sorted(pos)
+
+
+def test_all_pairs_pass_finds_what_greedy_misses() -> None:
+    # around a disc of radius 0.15 at the origin: the start sees vertex 2 (the farthest it sees,
+    # greedy's pick) but not the goal; vertex 1, just over the disc, sees the goal. Greedy keeps
+    # 0-2-3 (1.21), the shortest polyline is 0-1-3 (0.89)
+    from ntrl_core.planners.shortcut import _all_pairs, _greedy
+
+    rob = disc_robot()
+    path = np.array([[-0.4, 0.0], [0.0, 0.2], [-0.1, 0.45], [0.4, 0.0]])
+    assert validate_path(rob, path).valid
+    cfg = ShortcutConfig()
+    np.testing.assert_array_equal(_greedy(rob, path, cfg), path[[0, 2, 3]])
+    np.testing.assert_array_equal(_all_pairs(rob, path, cfg), path[[0, 1, 3]])
+
+
 def test_default_shortcut_cuts_the_corners_the_greedy_pass_keeps() -> None:
-    # a wide arc around the disc, as a field that prefers clearance draws it: the greedy pass can
+    # a wide arc around the disc, as a field that prefers clearance draws it: the vertex pass can
     # only keep some of its vertices; the default random passes pull the path in towards the disc
     rob = disc_robot()
     ang = np.linspace(np.pi, 0.0, 13)

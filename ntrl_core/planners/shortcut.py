@@ -2,10 +2,11 @@
 
 ``segments_clear`` sphere-traces many segments at once (from both ends, one exact_clearance call
 per round for all of them), the same certificate validate_path uses; a first call at a few probe
-points settles the plainly blocked and the plainly clear ones. ``shortcut_path`` then jumps
-greedily from each kept vertex to the farthest vertex it sees, and runs random passes between
-points inside segments. The result is never longer than the input and, when the input was
-valid, stays valid (every new segment passed the certified check).
+points settles the plainly blocked and the plainly clear ones. ``shortcut_path`` then keeps a
+subset of the path's vertices (on short paths the shortest polyline through the vertex pairs
+that one batched check clears; on long ones, greedily, the farthest vertex each kept one sees)
+and runs random passes between points inside segments. The result is never longer than the
+input and, when the input was valid, stays valid (every new segment passed the certified check).
 """
 from __future__ import annotations
 
@@ -28,10 +29,17 @@ class ShortcutConfig:
     max_rounds: int = 300
     #: inner points per segment probed in one call before tracing (segments_clear)
     probes: int = 8
-    #: random passes between points inside segments after the greedy pass: the greedy pass keeps
+    #: paths of up to this many vertices take the vertex pass as one batched check of every
+    #: vertex pair, keeping the shortest polyline through the clear ones (``_all_pairs``), instead
+    #: of one check per kept vertex (the greedy pass: the farthest vertex each kept one sees).
+    #: Longer paths take the greedy pass, whose checks grow linearly, not quadratically. 24
+    #: covers 90 % of the field planners' indoor paths: 0.97-0.98x the plan time indoors, level
+    #: on C3D and maze_a, lengths within 0.1 % (docs/RESULTS.md 2l). 0: always greedy
+    all_pairs_max: int = 24
+    #: random passes between points inside segments after the vertex pass: that pass keeps
     #: the corners where the field's path turned (off the walls, since T prefers clearance);
     #: these cut them, for paths 2-6 % shorter than before and shorter than RRTConnect's
-    #: simplified ones, at 2-4.5 ms per plan (docs/RESULTS.md 2e). 0: the greedy pass only
+    #: simplified ones, at 2-4.5 ms per plan (docs/RESULTS.md 2e). 0: the vertex pass only
     random_passes: int = 10
     random_pairs: int = 64
     #: this share of the pairs straddles a random inner vertex, each end up to corner_width of
@@ -144,6 +152,29 @@ def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
     return path[keep]
 
 
+def _all_pairs(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
+    """The shortest polyline through path's vertices, in order, over the segments that one
+    batched check certifies (and the input's own segments, which keep a valid input valid)."""
+    N = len(path)
+    i, j = np.triu_indices(N, k=2)
+    clear = np.zeros((N, N), dtype=bool)
+    clear[i, j] = segments_clear(robot, path[i], path[j], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+    k = np.arange(N - 1)
+    clear[k, k + 1] = True
+    dist = np.full(N, np.inf)
+    dist[0] = 0.0
+    prev = np.zeros(N, dtype=np.intp)
+    for b in range(1, N):  # vertices in path order: every edge runs forward
+        a = np.nonzero(clear[:b, b])[0]
+        cand = dist[a] + np.linalg.norm(path[a] - path[b], axis=1)
+        m = int(cand.argmin())
+        dist[b], prev[b] = cand[m], a[m]
+    keep = [N - 1]
+    while keep[-1] != 0:
+        keep.append(int(prev[keep[-1]]))
+    return path[keep[::-1]]
+
+
 def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.random.Generator) -> np.ndarray:
     """Try random pairs of points along the path (one batched check), most of them around a
     corner; apply the valid ones that save the most, as many as do not overlap along the path."""
@@ -202,7 +233,7 @@ def shortcut_path(
     path = np.concatenate([path[:1], path[1:][moved]]) if not np.all(moved) else path
     if len(path) < 3:
         return path
-    out = _greedy(robot, path, cfg)
+    out = _all_pairs(robot, path, cfg) if len(path) <= cfg.all_pairs_max else _greedy(robot, path, cfg)
     if cfg.random_passes > 0 and len(out) >= 3:
         rng = rng or np.random.default_rng(0)
         length = path_length(out)
