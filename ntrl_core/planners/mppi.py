@@ -48,9 +48,9 @@ class MPPIConfig:
     samples: int = 32  # K
     #: 1 instead of the demo's 5: each rollout is one certified step scored by T beyond it (the
     #: cost-to-go is the terminal value). Against horizon 3, once a refused step takes a covered
-    #: rollout step (rollout_fallback), 0.86-0.89x the median time indoors, 0.98-0.99x on C3D,
-    #: paths as long, every problem solved (docs/RESULTS.md 2l; before that fallback, horizon 1
-    #: took more iterations, 2i)
+    #: rollout step (rollout_fallback), 0.86-0.88x the median time indoors, 0.77x on maze_a,
+    #: level on C3D, paths as long, every problem solved (docs/RESULTS.md 2l; before that
+    #: fallback, horizon 1 took more iterations, 2i)
     horizon: int = 1  # H
     #: step bound = clamp(step_gain * clearance, min_step, max_step) per problem and iteration;
     #: an applied step longer than the clearance is certified by clearance samples along it.
