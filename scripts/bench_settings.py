@@ -49,10 +49,12 @@ def apply_settings(cfg, settings: list[str]) -> None:
             raise SystemExit(f"setting {kv!r}: {type(obj).__name__} has no field {last!r}")
         cur = getattr(obj, last)
         try:
-            if isinstance(cur, bool):
+            if raw.lower() == "none":  # e.g. shortcut=none: no shortcutting
+                val = None
+            elif dataclasses.is_dataclass(cur) or cur is None:
+                raise ValueError
+            elif isinstance(cur, bool):
                 val = raw.lower() in ("1", "true", "yes")
-            elif cur is None:
-                val = None if raw.lower() == "none" else float(raw)
             else:
                 val = type(cur)(raw)
         except ValueError:

@@ -19,11 +19,14 @@ def test_sets_typed_and_nested_fields():
     assert cfg.rollout_fallback is False
     assert cfg.shortcut.random_passes == 2
     assert cfg.march.connect_samples == 17
+    apply_settings(cfg, ["shortcut=none"])
+    assert cfg.shortcut is None
     fresh = MPPIConfig()  # nested configs are per instance: the defaults are untouched
     assert fresh.shortcut.random_passes != 2 and fresh.march.connect_samples != 17
 
 
-@pytest.mark.parametrize("bad", ["horizon", "nosuchfield=1", "nosuch.field=1", "horizon.x=1", "horizon=abc"])
+@pytest.mark.parametrize("bad", ["horizon", "nosuchfield=1", "nosuch.field=1", "horizon.x=1", "horizon=abc",
+                                 "shortcut=3"])
 def test_rejects_unknown_or_malformed(bad):
     with pytest.raises(SystemExit):
         apply_settings(MPPIConfig(), [bad])
