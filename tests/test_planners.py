@@ -173,6 +173,16 @@ def disc_robot() -> PointRobot:
     return PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], obstacles=[Disc([0.0, 0.0], 0.15)]))
 
 
+def arc_around_disc(seed: int, max_vertices: int) -> np.ndarray:
+    """A random polyline of 3 to max_vertices - 1 vertices winding around disc_robot's disc
+    (often, not always, clear of it)."""
+    rng = np.random.default_rng(seed)
+    a0 = rng.uniform(0, 2 * np.pi)
+    ang = np.linspace(a0, a0 + rng.uniform(0.5, 1.8) * np.pi, int(rng.integers(3, max_vertices)))
+    rad = rng.uniform(0.17, 0.45, len(ang))
+    return np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+
+
 def no_join(cfg_march: MarchConfig) -> MarchConfig:
     """Join only near the goal, so the planners really march (the free join ends at once)."""
     cfg_march.connect_radius = 0.03
@@ -397,11 +407,7 @@ def test_all_pairs_pass_is_valid_and_no_longer_than_greedy(seed) -> None:
     from ntrl_core.planners.shortcut import _all_pairs, _greedy
 
     rob = disc_robot()
-    rng = np.random.default_rng(seed)
-    a0 = rng.uniform(0, 2 * np.pi)
-    ang = np.linspace(a0, a0 + rng.uniform(0.5, 1.8) * np.pi, int(rng.integers(3, 16)))
-    rad = rng.uniform(0.17, 0.45, len(ang))
-    path = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+    path = arc_around_disc(seed, 16)
     if not validate_path(rob, path).valid:
         return
     cfg = ShortcutConfig()
@@ -430,14 +436,56 @@ def test_all_pairs_pass_finds_what_greedy_misses() -> None:
 
 def test_default_shortcut_cuts_the_corners_the_greedy_pass_keeps() -> None:
     # a wide arc around the disc, as a field that prefers clearance draws it: the vertex pass can
-    # only keep some of its vertices; the default random passes pull the path in towards the disc
+    # only keep some of its vertices; the windowed passes, and the random ones each on its own,
+    # pull the path in towards the disc
     rob = disc_robot()
     ang = np.linspace(np.pi, 0.0, 13)
     path = np.stack([0.4 * np.cos(ang), 0.4 * np.sin(ang)], 1)
-    greedy = shortcut_path(rob, path, ShortcutConfig(random_passes=0))
-    default = shortcut_path(rob, path, ShortcutConfig(), np.random.default_rng(0))
-    assert validate_path(rob, default).valid
-    assert path_length(default) < 0.97 * path_length(greedy)
+    greedy = path_length(shortcut_path(rob, path, ShortcutConfig(random_passes=0, window_passes=0)))
+    for cfg in (ShortcutConfig(), ShortcutConfig(random_passes=0), ShortcutConfig(window_passes=0)):
+        out = shortcut_path(rob, path, cfg, np.random.default_rng(0))
+        assert validate_path(rob, out).valid
+        assert path_length(out) < 0.97 * greedy
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 3), st.integers(2, 9))
+def test_window_pass_is_valid_and_never_longer(seed, points, window) -> None:
+    # the dense path's own segments are among the candidates, so the shortest polyline through
+    # the clear pairs is never longer than the input, and each new segment is certified
+    from ntrl_core.planners.shortcut import _window_pass
+
+    rob = disc_robot()
+    path = arc_around_disc(seed, 10)
+    if not validate_path(rob, path).valid:
+        return
+    out = _window_pass(rob, path, ShortcutConfig(window_points=points, window=window))
+    np.testing.assert_array_equal(out[[0, -1]], path[[0, -1]])
+    assert validate_path(rob, out).valid
+    assert path_length(out) <= path_length(path) + 1e-12
+
+
+def test_window_pass_cuts_a_corner_the_vertex_pass_keeps() -> None:
+    # an L around the disc's corner side: the start-goal chord crosses the disc, so the vertex
+    # pass keeps the corner (length 1.6). With 3 inner points per segment the windowed pass
+    # finds chords that clear the disc, such as (-0.4, -0.4) -> (0.4, 0) (1.294 in all); its
+    # vertices lie on the input path
+    from ntrl_core.planners.shortcut import _all_pairs, _window_pass
+
+    rob = disc_robot()  # radius 0.15 at the origin
+    path = np.array([[-0.4, -0.4], [0.4, -0.4], [0.4, 0.4]])
+    cfg = ShortcutConfig(window_points=3, window=8)
+    np.testing.assert_array_equal(_all_pairs(rob, path, cfg), path)
+    out = _window_pass(rob, path, cfg)
+    assert validate_path(rob, out).valid
+    assert path_length(out) <= 1.2945
+    on_first = np.isclose(out[:, 1], -0.4) & (out[:, 0] >= -0.4 - 1e-12)
+    on_second = np.isclose(out[:, 0], 0.4) & (out[:, 1] <= 0.4 + 1e-12)
+    assert np.all(on_first | on_second)
+    # a second pass densifies the new segments and pulls the path further in
+    again = _window_pass(rob, out, cfg)
+    assert validate_path(rob, again).valid
+    assert path_length(again) < path_length(out) - 1e-3
 
 
 def test_corner_pairs_straddle_an_inner_vertex_within_their_width() -> None:

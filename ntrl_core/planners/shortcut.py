@@ -4,9 +4,11 @@
 per round for all of them), the same certificate validate_path uses; a first call at a few probe
 points settles the plainly blocked and the plainly clear ones. ``shortcut_path`` then keeps a
 subset of the path's vertices (on short paths the shortest polyline through the vertex pairs
-that one batched check clears; on long ones, greedily, the farthest vertex each kept one sees)
-and runs random passes between points inside segments. The result is never longer than the
-input and, when the input was valid, stays valid (every new segment passed the certified check).
+that one batched check clears; on long ones, greedily, the farthest vertex each kept one sees),
+cuts the corners left with windowed passes (the shortest polyline through the clear pairs of
+points placed along the segments) and runs random passes between points inside segments. The
+result is never longer than the input and, when the input was valid, stays valid (every new
+segment passed the certified check).
 """
 from __future__ import annotations
 
@@ -36,6 +38,16 @@ class ShortcutConfig:
     #: covers 90 % of the field planners' indoor paths: 0.97-0.98x the plan time indoors, level
     #: on C3D and maze_a, lengths within 0.1 % (docs/RESULTS.md 2l). 0: always greedy
     all_pairs_max: int = 24
+    #: windowed passes after the vertex pass: the path gets window_points evenly spaced
+    #: points inside each segment, every pair of points at most ``window`` apart along the
+    #: dense path goes through one batched check, and the shortest polyline through the clear
+    #: pairs is kept (``_window_pass``). Each pass cuts every corner the vertex pass kept, as
+    #: far as the point spacing allows, where the random passes reach only some of them: MPPI's
+    #: maze paths 8 % shorter (2.6 % longer than RRTConnect's before), indoor ones 0.5-1 %, at
+    #: about the same plan time (docs/RESULTS.md 2m). Stops early like the random passes. 0: none
+    window_passes: int = 3
+    window: int = 4
+    window_points: int = 3
     #: random passes between points inside segments after the vertex pass: that pass keeps
     #: the corners where the field's path turned (off the walls, since T prefers clearance);
     #: these cut them, for paths 2-6 % shorter than before and shorter than RRTConnect's
@@ -175,6 +187,66 @@ def _all_pairs(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarra
     return path[keep[::-1]]
 
 
+def _shortest_forward(path: np.ndarray, a: np.ndarray, b: np.ndarray, clear: np.ndarray) -> np.ndarray:
+    """The shortest polyline from path[0] to path[-1] through path's points in order, over the
+    consecutive segments (always allowed) and the pairs a[k] < b[k] with clear[k]. -> indices."""
+    N = len(path)
+    dist = np.full(N, np.inf)
+    dist[0] = 0.0
+    prev = np.arange(-1, N - 1)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    a, b = a[clear], b[clear]
+    w = np.linalg.norm(path[b] - path[a], axis=1)
+    order = np.argsort(b, kind="stable")
+    a, b, w = a[order], b[order], w[order]
+    start = np.searchsorted(b, np.arange(N + 1))
+    d, pv = dist.tolist(), prev.tolist()  # python floats: the loop touches a few entries each
+    al, wl, sl = a.tolist(), w.tolist(), seg.tolist()
+    for j in range(1, N):  # every edge runs forward: one sweep in path order settles it
+        best, arg = d[j - 1] + sl[j - 1], j - 1
+        for k in range(start[j], start[j + 1]):
+            c = d[al[k]] + wl[k]
+            if c < best:
+                best, arg = c, al[k]
+        d[j], pv[j] = best, arg
+    keep = [N - 1]
+    while keep[-1] != 0:
+        keep.append(pv[keep[-1]])
+    return np.array(keep[::-1])
+
+
+def _window_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
+    """Densify the path (window_points inner points per segment), check every pair of dense
+    points up to ``window`` apart in one batched call, keep the shortest polyline through
+    the clear ones. Never longer than the input: its own segments are among the candidates."""
+    n = cfg.window_points + 1
+    f = unit_fractions(n + 1)[:-1]  # 0, 1/n, ..., (n-1)/n
+    inner = path[:-1, None] + f[None, :, None] * np.diff(path, axis=0)[:, None]  # (M - 1, n, dof)
+    dense = np.concatenate([inner.reshape(-1, path.shape[1]), path[-1:]])
+    N = len(dense)
+    span = np.arange(2, min(cfg.window, N - 1) + 1)
+    if len(span) == 0:
+        return path
+    a = np.repeat(np.arange(N), len(span))
+    b = a + np.tile(span, N)
+    inside = b < N
+    a, b = a[inside], b[inside]
+    # pairs on one input segment (a vertex ends the segment before it) gain nothing
+    apart = b // n > a // n + (b % n == 0)
+    a, b = a[apart], b[apart]
+    if len(a) == 0:
+        return path
+    clear = segments_clear(robot, dense[a], dense[b], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+    keep = _shortest_forward(dense, a, b, clear)
+    out = dense[keep]
+    # drop the dense points the polyline passes straight through (on one input segment)
+    if len(out) > 2:
+        seg = np.linalg.norm(np.diff(out, axis=0), axis=1)
+        bend = seg[:-1] + seg[1:] - np.linalg.norm(out[2:] - out[:-2], axis=1)
+        out = np.concatenate([out[:1], out[1:-1][bend > 1e-12], out[-1:]])
+    return out
+
+
 def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.random.Generator) -> np.ndarray:
     """Try random pairs of points along the path (one batched check), most of them around a
     corner; apply the valid ones that save the most, as many as do not overlap along the path."""
@@ -222,7 +294,7 @@ def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.ra
 def shortcut_path(
     robot: Robot, path: np.ndarray, cfg: ShortcutConfig | None = None, rng: np.random.Generator | None = None
 ) -> np.ndarray:
-    """Shorten a polyline. path: (N, dof) -> (M, dof), M <= N + random_passes * random_pairs, same end points."""
+    """Shorten a polyline. path: (N, dof) -> (M, dof), same end points, never longer."""
     cfg = cfg or ShortcutConfig()
     path = np.asarray(path, dtype=np.float64)
     if len(path) < 3:
@@ -234,6 +306,14 @@ def shortcut_path(
     if len(path) < 3:
         return path
     out = _all_pairs(robot, path, cfg) if len(path) <= cfg.all_pairs_max else _greedy(robot, path, cfg)
+    length = path_length(out)
+    for _ in range(cfg.window_passes):
+        if len(out) < 3:
+            break
+        out = _window_pass(robot, out, cfg)
+        before, length = length, path_length(out)
+        if length > (1 - cfg.random_min_gain) * before:
+            break
     if cfg.random_passes > 0 and len(out) >= 3:
         rng = rng or np.random.default_rng(0)
         length = path_length(out)
