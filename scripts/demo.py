@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -67,21 +66,26 @@ def main() -> int:
     rows = []
     for name, run in runs.items():
         starts, goals = problems(run, args.problems, seed=0)
+        per = {}
         for pl in PLANNERS:
             planner = run.planner(pl)
-            t0 = time.perf_counter()
             limit = None if pl == "fmm" else args.time_limit  # fast marching is not anytime
-            res = [planner.plan(a, b, limit) for a, b in zip(starts, goals)]
-            wall = time.perf_counter() - t0
+            per[pl] = [planner.plan(a, b, limit) for a, b in zip(starts, goals)]
+        # lengths over the problems every planner solved: a planner that fails the long
+        # problems would otherwise show the shortest mean
+        common = [i for i in range(len(starts)) if all(res[i].success for res in per.values())]
+        for pl, res in per.items():
             sm = summarise(res)
-            rows.append((name, pl, sm["success_rate"], sm["median_time_s"], sm["mean_length"] * run.scene.scale,
-                         wall, ",".join(f"{k}:{v}" for k, v in sm["solved_by"].items())))
-    hdr = f"{'scene':8s} {'planner':11s} {'success':>8s} {'median ms':>10s} {'mean length':>12s}  solved by"
+            ln = np.mean([res[i].length for i in common]) * run.scene.scale if common else float("nan")
+            rows.append((name, pl, sm["success_rate"], sm["median_time_s"], ln, len(common),
+                         ",".join(f"{k}:{v}" for k, v in sm["solved_by"].items())))
+    hdr = f"{'scene':8s} {'planner':11s} {'success':>8s} {'median ms':>10s} {'mean length*':>13s}  solved by"
     print(hdr)
     print("-" * len(hdr))
-    for name, pl, sr, med, ln, _, by in rows:
-        print(f"{name:8s} {pl:11s} {sr:8.1%} {1e3 * med:10.2f} {ln:12.3f}  {by}")
-    print("(length in scene units; every success validated against the exact geometry)")
+    for name, pl, sr, med, ln, nc, by in rows:
+        print(f"{name:8s} {pl:11s} {sr:8.1%} {1e3 * med:10.2f} {ln:9.3f} ({nc:d})  {by}")
+    print("(* mean over the (n) problems that every planner solved, scene units; every success "
+          "validated against the exact geometry)")
     return 0
 
 
