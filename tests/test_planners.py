@@ -488,6 +488,20 @@ def test_window_pass_cuts_a_corner_the_vertex_pass_keeps() -> None:
     assert path_length(again) < path_length(out) - 1e-3
 
 
+def test_window_pass_settings_at_their_limits() -> None:
+    # no inner points: a windowed vertex pass; a window under 2 pairs nothing; a negative
+    # count of points is refused with a clear message
+    from ntrl_core.planners.shortcut import _window_pass
+
+    rob = disc_robot()
+    path = np.array([[-0.4, -0.4], [0.0, -0.4], [0.4, -0.4], [0.4, 0.4]])
+    out = _window_pass(rob, path, ShortcutConfig(window_points=0, window=8))
+    assert validate_path(rob, out).valid and path_length(out) <= path_length(path)
+    np.testing.assert_array_equal(_window_pass(rob, path, ShortcutConfig(window=1)), path)
+    with pytest.raises(ValueError, match="window_points"):
+        _window_pass(rob, path, ShortcutConfig(window_points=-1))
+
+
 def test_corner_pairs_straddle_an_inner_vertex_within_their_width() -> None:
     # an L in free space: with every pair around the corner, one pass replaces the corner by a
     # chord whose ends lie within corner_width of the path's length from it

@@ -42,9 +42,10 @@ class ShortcutConfig:
     #: points inside each segment, every pair of points at most ``window`` apart along the
     #: dense path goes through one batched check, and the shortest polyline through the clear
     #: pairs is kept (``_window_pass``). Each pass cuts every corner the vertex pass kept, as
-    #: far as the point spacing allows, where the random passes reach only some of them: MPPI's
-    #: maze paths 8 % shorter (2.6 % longer than RRTConnect's before), indoor ones 0.5-1 %, at
-    #: about the same plan time (docs/RESULTS.md 2m). Stops early like the random passes. 0: none
+    #: far as the point spacing allows, where the random passes reach only some of them: the
+    #: field planners' maze paths 10-11 % shorter (now 5 % shorter than RRTConnect's, 2.6 %
+    #: longer before) for 5-8 % more plan time, indoor ones 0.6-0.8 % at the same time
+    #: (docs/RESULTS.md 2m). Stops early like the random passes. 0: none
     window_passes: int = 3
     window: int = 4
     window_points: int = 3
@@ -219,6 +220,8 @@ def _window_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndar
     """Densify the path (window_points inner points per segment), check every pair of dense
     points up to ``window`` apart in one batched call, keep the shortest polyline through
     the clear ones. Never longer than the input: its own segments are among the candidates."""
+    if cfg.window_points < 0:
+        raise ValueError(f"shortcut window_points must be >= 0, got {cfg.window_points}")
     n = cfg.window_points + 1
     f = unit_fractions(n + 1)[:-1]  # 0, 1/n, ..., (n-1)/n
     inner = path[:-1, None] + f[None, :, None] * np.diff(path, axis=0)[:, None]  # (M - 1, n, dof)
