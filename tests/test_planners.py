@@ -489,14 +489,15 @@ def test_window_pass_cuts_a_corner_the_vertex_pass_keeps() -> None:
 
 
 def test_window_pass_settings_at_their_limits() -> None:
-    # no inner points: a windowed vertex pass; a window under 2 pairs nothing; a negative
-    # count of points is refused with a clear message
+    # no inner points: a windowed vertex pass, which skips vertex 2 (0.0, -0.4) -> (0.4, 0.4)
+    # clears the disc); a window under 2 pairs nothing; a negative count of points is refused
     from ntrl_core.planners.shortcut import _window_pass
 
     rob = disc_robot()
     path = np.array([[-0.4, -0.4], [0.0, -0.4], [0.4, -0.4], [0.4, 0.4]])
     out = _window_pass(rob, path, ShortcutConfig(window_points=0, window=8))
-    assert validate_path(rob, out).valid and path_length(out) <= path_length(path)
+    assert validate_path(rob, out).valid
+    np.testing.assert_array_equal(out, path[[0, 1, 3]])
     np.testing.assert_array_equal(_window_pass(rob, path, ShortcutConfig(window=1)), path)
     with pytest.raises(ValueError, match="window_points"):
         _window_pass(rob, path, ShortcutConfig(window_points=-1))

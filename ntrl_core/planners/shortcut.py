@@ -61,7 +61,8 @@ class ShortcutConfig:
     #: time and 0.4 % shorter paths than uniform pairs stopped at 0.5 % (docs/RESULTS.md 2h)
     corner_fraction: float = 0.75
     corner_width: float = 0.15
-    #: stop the random passes once one saves less than this fraction of the length
+    #: stop the windowed passes, and then the random ones, once a pass saves less than this
+    #: fraction of the length
     random_min_gain: float = 0.02
 
 
@@ -168,51 +169,35 @@ def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
 def _all_pairs(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
     """The shortest polyline through path's vertices, in order, over the segments that one
     batched check certifies (and the input's own segments, which keep a valid input valid)."""
-    N = len(path)
-    i, j = np.triu_indices(N, k=2)
-    clear = np.zeros((N, N), dtype=bool)
-    clear[i, j] = segments_clear(robot, path[i], path[j], cfg.min_clearance, cfg.max_rounds, cfg.probes)
-    k = np.arange(N - 1)
-    clear[k, k + 1] = True
-    dist = np.full(N, np.inf)
-    dist[0] = 0.0
-    prev = np.zeros(N, dtype=np.intp)
-    for b in range(1, N):  # vertices in path order: every edge runs forward
-        a = np.nonzero(clear[:b, b])[0]
-        cand = dist[a] + np.linalg.norm(path[a] - path[b], axis=1)
-        m = int(cand.argmin())
-        dist[b], prev[b] = cand[m], a[m]
-    keep = [N - 1]
-    while keep[-1] != 0:
-        keep.append(int(prev[keep[-1]]))
-    return path[keep[::-1]]
+    i, j = np.triu_indices(len(path), k=2)
+    clear = segments_clear(robot, path[i], path[j], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+    return path[_shortest_forward(path, i, j, clear)]
 
 
 def _shortest_forward(path: np.ndarray, a: np.ndarray, b: np.ndarray, clear: np.ndarray) -> np.ndarray:
     """The shortest polyline from path[0] to path[-1] through path's points in order, over the
-    consecutive segments (always allowed) and the pairs a[k] < b[k] with clear[k]. -> indices."""
+    consecutive segments (always allowed) and the pairs a[k] < b[k] with clear[k]; of equal
+    ones, each point's step from the earliest point. -> indices into path."""
     N = len(path)
-    dist = np.full(N, np.inf)
-    dist[0] = 0.0
-    prev = np.arange(-1, N - 1)
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     a, b = a[clear], b[clear]
-    w = np.linalg.norm(path[b] - path[a], axis=1)
-    order = np.argsort(b, kind="stable")
-    a, b, w = a[order], b[order], w[order]
-    start = np.searchsorted(b, np.arange(N + 1))
-    d, pv = dist.tolist(), prev.tolist()  # python floats: the loop touches a few entries each
-    al, wl, sl = a.tolist(), w.tolist(), seg.tolist()
+    order = np.lexsort((a, b))  # by end point, then start point
+    a, b = a[order], b[order]
+    w = np.linalg.norm(path[b] - path[a], axis=1).tolist()
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1).tolist()
+    start = np.searchsorted(b, np.arange(N + 1)).tolist()
+    al = a.tolist()
+    # python floats: the sweep touches a few entries per point, where numpy's calls cost more
+    d, prev = [0.0] * N, list(range(-1, N - 1))
     for j in range(1, N):  # every edge runs forward: one sweep in path order settles it
-        best, arg = d[j - 1] + sl[j - 1], j - 1
+        best, arg = d[j - 1] + seg[j - 1], j - 1
         for k in range(start[j], start[j + 1]):
-            c = d[al[k]] + wl[k]
-            if c < best:
+            c = d[al[k]] + w[k]
+            if c < best or (c == best and al[k] < arg):
                 best, arg = c, al[k]
-        d[j], pv[j] = best, arg
+        d[j], prev[j] = best, arg
     keep = [N - 1]
     while keep[-1] != 0:
-        keep.append(pv[keep[-1]])
+        keep.append(prev[keep[-1]])
     return np.array(keep[::-1])
 
 
@@ -319,7 +304,6 @@ def shortcut_path(
             break
     if cfg.random_passes > 0 and len(out) >= 3:
         rng = rng or np.random.default_rng(0)
-        length = path_length(out)
         for _ in range(cfg.random_passes):
             out = _random_pass(robot, out, cfg, rng)
             before, length = length, path_length(out)
