@@ -77,6 +77,11 @@ class TrainConfig:
     #: the floor moves the PDE, and its solution, continuously to the scene's. None = off
     wall_speed_start: float | None = None
     wall_speed_until: float = 0.5
+    #: an exponential moving average of the weights, updated once an epoch (after the rollback
+    #: decision) with this decay (0 = off; 0.9 averages over about the last ten epochs). The
+    #: average is what gets evaluated, checkpointed and returned; with eval_every, the trained
+    #: weights' own error is logged beside it as raw_rel_error
+    ema_decay: float = 0.0
 
 
 @dataclass
@@ -167,6 +172,8 @@ class RunConfig:
         if not (t.priority >= 0 and 0 <= t.priority_uniform <= 1):
             raise ConfigError(f"train.priority must be >= 0 and train.priority_uniform in [0, 1]; got "
                               f"{t.priority!r}, {t.priority_uniform!r}")
+        if not (isinstance(t.ema_decay, (int, float)) and 0 <= t.ema_decay < 1):
+            raise ConfigError(f"train.ema_decay must be in [0, 1) (0 = off); got {t.ema_decay!r}")
         if t.wall_speed_start is not None and not (0 < t.wall_speed_start <= 1 and 0 < t.wall_speed_until <= 1):
             raise ConfigError(f"train.wall_speed_start must be in (0, 1] (or null) and train.wall_speed_until "
                               f"in (0, 1]; got {t.wall_speed_start!r}, {t.wall_speed_until!r}")

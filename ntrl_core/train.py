@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -127,6 +128,8 @@ def train(
     splits the batch evenly among the scenes, each conditioned on its own cloud.
     With out_dir: writes checkpoint.pt (best-so-far by evaluation, else the last epoch) and
     log.jsonl as it goes. ``evaluator(model)`` -> {"rel_error": ...} runs every eval_every epochs.
+    With train.ema_decay > 0 the model evaluated, checkpointed and returned is the weights'
+    moving average; the trained weights' own evaluation is logged with keys prefixed raw_.
     ``speed``: each scene's S* (loss.td_cost "path" evaluates it along the TD steps); None: built
     from cfg.speed and the robot's scene kind.
     cfg.roadmap.nodes > 0: each step also fits T to anchors from each scene's roadmap (roadmap.py;
@@ -153,6 +156,9 @@ def train(
         raise ValueError("train.wall_speed_start needs speed fields that know their minimum (SpeedField.s_min)")
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=tc.lr)
+    # buffers too: a frozen Fourier matrix averages to itself
+    ema = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc.ema_decay), use_buffers=True)
+           if tc.ema_decay else None)
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
                torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]
     clouds = [c.to(device) if c is not None else None for c in clouds]
@@ -253,6 +259,9 @@ def train(
                 repeats = 0
                 history.append((epoch_loss, copy.deepcopy(model.state_dict()), copy.deepcopy(opt.state_dict())))
             prev_loss = epoch_loss
+            if ema is not None:  # once an epoch, after the rollback: a spike is never averaged in
+                ema.update_parameters(model)
+            kept = model if ema is None else ema.module  # what is evaluated, saved and returned
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
@@ -264,11 +273,14 @@ def train(
                 rec["seen_loss"] = _held_out_loss(model, seen, bounds, clouds, speeds, cfg, input_grad)
             if evaluator is not None and tc.eval_every and (epoch % tc.eval_every == 0 or last):
                 model.eval()
-                rec.update(evaluator(model))
+                if ema is not None:
+                    kept.eval()
+                    rec.update({f"raw_{k}": v for k, v in evaluator(model).items()})
+                rec.update(evaluator(kept))
                 err = rec.get("rel_error", math.inf)
                 if out and err < best_err:
                     best_err = err
-                    save_checkpoint(out / "checkpoint.pt", model, cfg.to_dict(), {"epoch": epoch, **rec})
+                    save_checkpoint(out / "checkpoint.pt", kept, cfg.to_dict(), {"epoch": epoch, **rec})
             records.append(rec)
             if log_f:
                 log_f.write(json.dumps(rec) + "\n")
@@ -286,7 +298,11 @@ def train(
     if out and math.isfinite(best_err):
         # hand back the best evaluated state, which is what the checkpoint holds
         model, _ = load_checkpoint(out / "checkpoint.pt", device=str(device))
-    elif out:
-        save_checkpoint(out / "checkpoint.pt", model, cfg.to_dict(), {"epoch": records[-1]["epoch"] if records else 0})
+    else:
+        if ema is not None:
+            model = ema.module
+        if out:
+            save_checkpoint(out / "checkpoint.pt", model, cfg.to_dict(),
+                            {"epoch": records[-1]["epoch"] if records else 0})
     model.eval()
     return model, records

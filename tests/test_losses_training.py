@@ -772,3 +772,44 @@ def test_rollback_gives_up_after_its_repeats_and_keeps_the_epoch(monkeypatch, re
     cfg.train.rollback_max_repeats = repeats
     _, records = train(PointRobot(Scene(2, [0, 0], [1, 1])), _free_batch(), cfg, progress=False)
     assert [r["rolled_back"] for r in records] == expected
+
+
+def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path):
+    """train.ema_decay d: after each epoch the average is d * itself + (1 - d) * the trained
+    weights (the first epoch copies them); it is what gets evaluated, saved and returned, and
+    the trained weights' own evaluation is logged as raw_*."""
+    d = 0.7
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 64, 2
+    cfg.train.eval_every, cfg.train.ema_decay = 1, d
+    b = _free_batch()
+    batch = Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
+    seen = []  # the state of each model the evaluator is given: raw, then average, each epoch
+
+    def evaluator(m):
+        seen.append({k: v.detach().clone() for k, v in m.state_dict().items()})
+        return {"rel_error": 1.0 / len(seen)}  # every evaluation better than the last: the last is kept
+
+    model, records = train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, tmp_path / "run",
+                           evaluator=evaluator, progress=False)
+    raw, avg = seen[0::2], seen[1::2]
+    assert len(raw) == len(avg) == 5
+    w = "trunk.out.weight"
+    assert torch.equal(avg[0][w], raw[0][w])
+    for k in range(1, 5):
+        assert torch.allclose(avg[k][w], d * avg[k - 1][w] + (1 - d) * raw[k][w], atol=1e-6)
+    assert not torch.allclose(avg[-1][w], raw[-1][w])
+    assert records[-1]["raw_rel_error"] == 1.0 / 9 and records[-1]["rel_error"] == 1.0 / 10
+    assert torch.equal(model.state_dict()[w], avg[-1][w])
+    loaded, _ = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert torch.equal(loaded.state_dict()[w], avg[-1][w])
+    # without an evaluator the average is still what comes back
+    cfg.train.eval_every = 0
+    model2, _ = train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
+    cfg.train.ema_decay = 0.0
+    plain, _ = train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
+    assert not torch.allclose(model2.state_dict()[w], plain.state_dict()[w])
+    with pytest.raises(ConfigError, match="ema_decay"):
+        cfg.train.ema_decay = 1.0
+        train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
