@@ -53,16 +53,19 @@ def geometry_fingerprint(robot: Robot, n: int = 4096) -> str:
     return h.hexdigest()[:16]
 
 
-def _uniform(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
+def uniform_points(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
+    """n points uniform in the box [lo, hi]: (n, dof)."""
     return rng.uniform(lo, hi, size=(n, len(lo)))
 
 
-def _near_band(robot: Robot, speed: SpeedField, rng: np.random.Generator, n: int) -> np.ndarray:
+def near_band_points(robot: Robot, speed: SpeedField, rng: np.random.Generator, n: int) -> np.ndarray:
+    """n points (n, dof) whose clearance lies between the speed's d_min and d_max (the band where
+    S* changes), filled up uniformly where the scene has too little obstacle surface."""
     lo, hi = robot.lower, robot.upper
     d_min, d_max = speed.cfg.d_min, speed.cfg.d_max
     out, have = [], 0
     for _ in range(200):
-        q = _uniform(rng, lo, hi, max(8 * (n - have), 4096))
+        q = uniform_points(rng, lo, hi, max(8 * (n - have), 4096))
         with torch.no_grad():
             d = robot.clearance(torch.from_numpy(q)).numpy()
         q = q[(d > d_min) & (d < d_max)]
@@ -72,11 +75,14 @@ def _near_band(robot: Robot, speed: SpeedField, rng: np.random.Generator, n: int
             break
     q = np.concatenate(out) if out else np.zeros((0, len(lo)))
     if len(q) < n:  # a scene with little obstacle surface: fill up uniformly
-        q = np.concatenate([q, _uniform(rng, lo, hi, n - len(q))])
+        q = np.concatenate([q, uniform_points(rng, lo, hi, n - len(q))])
     return q[:n]
 
 
-def _goals(rng: np.random.Generator, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> np.ndarray:
+def goals_around(rng: np.random.Generator, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float
+                 ) -> np.ndarray:
+    """One goal per start (n, dof): along a random direction, at a distance uniform in [0, radius),
+    redrawn until inside [lo, hi] (uniform in the box after 100 tries)."""
     goals = np.empty_like(starts)
     todo = np.arange(len(starts))
     for _ in range(100):
@@ -88,7 +94,7 @@ def _goals(rng: np.random.Generator, starts: np.ndarray, lo: np.ndarray, hi: np.
         todo = todo[~ok]
         if len(todo) == 0:
             return goals
-    goals[todo] = _uniform(rng, lo, hi, len(todo))
+    goals[todo] = uniform_points(rng, lo, hi, len(todo))
     return goals
 
 
@@ -168,10 +174,11 @@ def _draw_pairs(robot: Robot, speed: SpeedField, cfg: SampleConfig) -> dict[str,
     rng = np.random.default_rng(cfg.seed)
     lo, hi = robot.lower, robot.upper
     n_near = int(round(cfg.near_fraction * cfg.n_pairs))
-    starts = np.concatenate([_near_band(robot, speed, rng, n_near), _uniform(rng, lo, hi, cfg.n_pairs - n_near)])
+    starts = np.concatenate([near_band_points(robot, speed, rng, n_near),
+                             uniform_points(rng, lo, hi, cfg.n_pairs - n_near)])
     rng.shuffle(starts)
     radius = cfg.goal_radius if cfg.goal_radius is not None else float(np.sqrt(robot.dof))
-    goals = _goals(rng, starts, lo, hi, radius)
+    goals = goals_around(rng, starts, lo, hi, radius)
     # half the pairs swap ends so the near-obstacle band feeds both arguments symmetrically
     swap = rng.random(len(starts)) < 0.5
     starts[swap], goals[swap] = goals[swap], starts[swap].copy()

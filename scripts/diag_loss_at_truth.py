@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from ntrl_core.baselines.fmm import grid_centres, grid_points, interpolate_grid  # noqa: E402
 from ntrl_core.losses import _step_cost  # noqa: E402
 from ntrl_core.run import Run  # noqa: E402
-from ntrl_core.samples import _goals, _near_band, _uniform  # noqa: E402
+from ntrl_core.samples import goals_around, near_band_points, uniform_points  # noqa: E402
 
 REGIONS = ("inside", "band", "open")
 
@@ -90,8 +90,8 @@ def main() -> int:
     clear = robot.exact_clearance(pts)
     S = speed.from_distance(torch.from_numpy(clear)).numpy().astype(np.float64).reshape((args.grid,) * 2)
     rng = np.random.default_rng(args.seed)
-    anchors = np.concatenate([_near_band(robot, speed, rng, 4 * args.anchors),
-                              _uniform(rng, robot.lower, robot.upper, 4 * args.anchors)])
+    anchors = np.concatenate([near_band_points(robot, speed, rng, 4 * args.anchors),
+                              uniform_points(rng, robot.lower, robot.upper, 4 * args.anchors)])
     anchors = anchors[robot.exact_clearance(anchors) > 0]
     anchors = anchors[rng.permutation(len(anchors))[: args.anchors]]
     sums = {who: {r: {k: [] for k in ("eikonal", "td", "normal")} for r in REGIONS} for who in ("truth", "model")}
@@ -102,7 +102,7 @@ def main() -> int:
         s_a = float(speed(torch.from_numpy(a[None]))[0])
         T = solve_same_pde(S, pts, dx, a, s_a)
         gx, gy = np.gradient(T, *dx)
-        g = _goals(rng, np.repeat(a[None], args.goals, 0), robot.lower, robot.upper, float(np.sqrt(robot.dof)))
+        g = goals_around(rng, np.repeat(a[None], args.goals, 0), robot.lower, robot.upper, float(np.sqrt(robot.dof)))
         g = g[np.linalg.norm(g - a, axis=1) > 0.01]
         s, n = (x.numpy().astype(np.float64) for x in speed.speed_and_normal(torch.from_numpy(g)))
         d = robot.exact_clearance(g)
