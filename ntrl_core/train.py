@@ -129,7 +129,8 @@ def train(
     With out_dir: writes checkpoint.pt (best-so-far by evaluation, else the last epoch) and
     log.jsonl as it goes. ``evaluator(model)`` -> {"rel_error": ...} runs every eval_every epochs.
     With train.ema_decay > 0 the model evaluated, checkpointed and returned is the weights'
-    moving average; the trained weights' own evaluation is logged with keys prefixed raw_.
+    moving average; the trained weights' own evaluation is logged with keys prefixed raw_, and
+    their last state is written to checkpoint_raw.pt.
     ``speed``: each scene's S* (loss.td_cost "path" evaluates it along the TD steps); None: built
     from cfg.speed and the robot's scene kind.
     cfg.roadmap.nodes > 0: each step also fits T to anchors from each scene's roadmap (roadmap.py;
@@ -295,6 +296,9 @@ def train(
     finally:
         if log_f:
             log_f.close()
+    if out and ema is not None:  # the trained weights themselves, to resume from or compare
+        save_checkpoint(out / "checkpoint_raw.pt", model, cfg.to_dict(),
+                        {"epoch": records[-1]["epoch"] if records else 0, "weights": "trained, not averaged"})
     if out and math.isfinite(best_err):
         # hand back the best evaluated state, which is what the checkpoint holds
         model, _ = load_checkpoint(out / "checkpoint.pt", device=str(device))

@@ -804,6 +804,8 @@ def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path
     assert torch.equal(model.state_dict()[w], avg[-1][w])
     loaded, _ = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert torch.equal(loaded.state_dict()[w], avg[-1][w])
+    raw_loaded, _ = load_checkpoint(tmp_path / "run" / "checkpoint_raw.pt")
+    assert torch.equal(raw_loaded.state_dict()[w], raw[-1][w])
     # without an evaluator the average is still what comes back
     cfg.train.eval_every = 0
     model2, _ = train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
