@@ -238,10 +238,14 @@ GRID = {"grid_levels": 3, "grid_min_res": 3, "grid_max_res": 12, "grid_table_siz
 
 
 @pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64}),
-                                    (2, {"sigma_high": 6.0}), (2, GRID), (3, GRID)])
-def test_the_numpy_copy_matches_the_torch_model(dof, kw):
+                                    (2, {"sigma_high": 6.0}), (2, GRID), (3, GRID), (2, {"n_freq": 80}),
+                                    (3, {**GRID, "n_freq": 64})])
+@pytest.mark.parametrize("n", [7, 20])
+def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
     """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
-    time and floored gradient as torch, in float32 (grid features too, dense and hashed)."""
+    time and floored gradient as torch, in float32 (grid features too, dense and hashed; with
+    n_freq 80 or grid features beside 64, the first layers have over 128 inputs, which 20
+    points' products sum block by block)."""
     from ntrl_core.model.numpy_field import NumpyField
     from ntrl_core.model.timefield import field_time_and_grad
 
@@ -252,7 +256,7 @@ def test_the_numpy_copy_matches_the_torch_model(dof, kw):
                 p.uniform_(-0.5, 0.5)
     nf = NumpyField.of(m)
     gen = torch.Generator().manual_seed(0)
-    x, g = torch.rand(7, dof, generator=gen) - 0.5, torch.rand(7, dof, generator=gen) - 0.5
+    x, g = torch.rand(n, dof, generator=gen) - 0.5, torch.rand(n, dof, generator=gen) - 0.5
     with torch.no_grad():
         f, tf = m.embed_tangent(x)
         fg = m.embed(g)

@@ -46,10 +46,41 @@ def _weights_version(model: nn.Module) -> int:
     return hash(tuple((id(t), t._version) for t in (*model.parameters(), *model.buffers())))
 
 
-def _linear(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
-    """(W^T (in, out), bias (out,)) as contiguous float32."""
-    w = layer.weight.detach().cpu().float().numpy()
-    return np.ascontiguousarray(w.T), layer.bias.detach().cpu().float().numpy().copy()
+#: products with more inputs than this are summed over blocks of this many inputs, for batches of
+#: at least _SPLIT_MIN_ROWS rows. OpenBLAS's Haswell kernel on an AMD Zen 1 core takes 2.6-4.4x
+#: longer for a (32-64, 256) x (256, 128) product than for two (., 128) x (128, 128) ones and
+#: their sum (docs/RESULTS.md 2n); elsewhere the split costs one addition
+_BLOCK = 128
+_SPLIT_MIN_ROWS = 16
+
+Linear = tuple[np.ndarray, np.ndarray, list[tuple[int, np.ndarray]] | None]
+
+
+def _linear(layer: nn.Linear) -> Linear:
+    """(W^T (in, out), bias (out,), blocks) as contiguous float32; blocks: (first input, rows
+    of W^T) of each _BLOCK inputs, or None for a layer of at most _BLOCK inputs."""
+    w = np.ascontiguousarray(layer.weight.detach().cpu().float().numpy().T)
+    blocks = ([(i, np.ascontiguousarray(w[i : i + _BLOCK])) for i in range(0, len(w), _BLOCK)]
+              if len(w) > _BLOCK else None)
+    return w, layer.bias.detach().cpu().float().numpy().copy(), blocks
+
+
+def _product(x: np.ndarray, layer: Linear) -> np.ndarray:
+    """x (m, in) @ W^T (in, out) -> (m, out), by blocks of inputs on batches where that is faster."""
+    w, _, blocks = layer
+    if blocks is None or len(x) < _SPLIT_MIN_ROWS:
+        return x @ w
+    y = x[:, : _BLOCK] @ blocks[0][1]
+    for i, wb in blocks[1:]:
+        y += x[:, i : i + len(wb)] @ wb
+    return y
+
+
+def _affine(x: np.ndarray, layer: Linear) -> np.ndarray:
+    """x (m, in) -> x W^T + b (m, out)."""
+    y = _product(x, layer)
+    y += layer[1]
+    return y
 
 
 class NumpyField:
@@ -119,15 +150,15 @@ class NumpyField:
         x = np.concatenate([np.sin(z), np.cos(z)], axis=-1)
         if self.grid is not None:
             x = np.concatenate([x, self.grid.features(q)[0]], axis=-1)
-        u = np.sin(x @ self.gate_u[0] + self.gate_u[1])
-        v = np.sin(x @ self.gate_v[0] + self.gate_v[1])
+        u = np.sin(_affine(x, self.gate_u))
+        v = np.sin(_affine(x, self.gate_v))
         d = u - v
-        h = x if self.inp is None else x @ self.inp[0] + self.inp[1]
+        h = x if self.inp is None else _affine(x, self.inp)
         for a, (l1, l2, l3) in zip(self.alpha, self.layers, strict=True):
-            z = v + np.sin(h @ l1[0] + l1[1]) * d
-            z = v + np.sin(z @ l2[0] + l2[1]) * d
-            h = h + a * (np.sin(z @ l3[0] + l3[1]) - h)
-        return h @ self.out[0] + self.out[1]
+            z = v + np.sin(_affine(h, l1)) * d
+            z = v + np.sin(_affine(z, l2)) * d
+            h = h + a * (np.sin(_affine(z, l3)) - h)
+        return _affine(h, self.out)
 
     def _embed_tangent(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # Value and tangents stacked as one (n, 1 + dof, w) array, row 0 the value: each layer
@@ -250,15 +281,15 @@ def _group_major(f: np.ndarray, groups: int, size: int) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(f.reshape(len(f), groups, size), -1, 0))
 
 
-def _linear_stacked(h: np.ndarray, layer: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+def _linear_stacked(h: np.ndarray, layer: Linear) -> np.ndarray:
     """A linear layer on stacked value and tangents h (n, 1 + dof, w_in): the bias only on the value."""
     n, k, w = h.shape
-    y = (h.reshape(n * k, w) @ layer[0]).reshape(n, k, -1)
+    y = _product(h.reshape(n * k, w), layer).reshape(n, k, -1)
     y[:, 0] += layer[1]
     return y
 
 
-def _sine_stacked(h: np.ndarray, layer: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+def _sine_stacked(h: np.ndarray, layer: Linear) -> np.ndarray:
     """sin(linear(h)) and its tangents, stacked as h (n, 1 + dof, w)."""
     y = _linear_stacked(h, layer)
     y[:, 1:] *= np.cos(y[:, :1])
