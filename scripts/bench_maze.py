@@ -6,6 +6,9 @@ MRN, Deep Norm, Euclidean) with everything else ours, and NTFields / P-NTFields 
 (factorised T = |q_s - q_g| / tau, Eikonal loss only; P-NTF adds the viscosity term).
 
     python scripts/bench_maze.py config/scenes/maze_a.yaml --epochs 100 --json out.json [--variants=ours,-L_E,NTF]
+    # the fixed-epoch protocol of docs/RESULTS.md 3q: 250 epochs, the converged reference
+    python scripts/bench_maze.py config/scenes/maze_c.yaml --epochs 250 --ref-grid 1024 --eval-every 50 \
+        --threads 1 --seed 2 --variants=ours,NTF --json out.json
     python scripts/bench_maze.py --merge a.json b.json ...     # one table from several partial runs
 """
 from __future__ import annotations
@@ -52,7 +55,11 @@ VARIANTS: dict[str, dict] = {
 }
 
 
-def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, threads: int | None = None) -> dict:
+def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, threads: int | None = None,
+                ref_grid: int | None = None, eval_every: int = 0) -> dict:
+    """Train one variant and compare its T with fast marching on ``grid`` cells (solved on
+    ``ref_grid`` cells where given). eval_every > 0: also every that many epochs, in ``curve``
+    (the evaluation's time is not counted in train_time_s)."""
     scene = load_scene(scene_path)
     robot = PointRobot(scene)
     base = defaults_for_kind(scene.kind, robot.dof)
@@ -62,13 +69,31 @@ def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, t
     cfg = RunConfig.from_dict(VARIANTS[name], base)
     speed = SpeedField(robot, cfg.speed, scene.kind)
     samples = make_samples(robot, speed, cfg.samples)
-    t0 = time.perf_counter()
-    model, records = train(robot, samples, cfg, progress=False, speed=speed)
-    t_train = time.perf_counter() - t0
     goals = default_eval_goals(robot)
-    err = fmm_error(model, robot, speed, goals, grid)
-    return {"scene": scene.name, "variant": name, "epochs": len(records), "train_time_s": t_train,
-            "abs_error_scene_units": err["abs_error"] * scene.scale, **err}
+    refs: dict = {}  # fast marching per goal, solved once for every evaluation
+
+    def evaluate(m) -> dict:
+        return fmm_error(m, robot, speed, goals, grid, ref_grid=ref_grid, refs=refs)
+
+    spent = [0.0]
+
+    def timed(m) -> dict:
+        t = time.perf_counter()
+        e = evaluate(m)
+        spent[0] += time.perf_counter() - t
+        return e
+
+    cfg.train.eval_every = eval_every
+    t0 = time.perf_counter()
+    model, records = train(robot, samples, cfg, progress=False, speed=speed,
+                           evaluator=timed if eval_every else None)
+    t_train = time.perf_counter() - t0 - spent[0]
+    err = evaluate(model)
+    curve = [{"epoch": r["epoch"], "rel_error": r["rel_error"], "spurious_minima": r.get("spurious_minima")}
+             for r in records if "rel_error" in r]
+    return {"scene": scene.name, "variant": name, "seed": seed, "epochs": len(records), "train_time_s": t_train,
+            "grid": grid, "ref_grid": ref_grid or grid, "abs_error_scene_units": err["abs_error"] * scene.scale,
+            **err, **({"curve": curve} if curve else {})}
 
 
 def table(rows: list[dict]) -> str:
@@ -92,6 +117,9 @@ def main() -> int:
                     help="comma-separated, e.g. --variants=ours,-L_E (with '=': names start with '-')")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--grid", type=int, default=128)
+    ap.add_argument("--ref-grid", type=int, default=None,
+                    help="solve fast marching on this many cells, read at --grid's (RESULTS 3h: 1024)")
+    ap.add_argument("--eval-every", type=int, default=0, help="also evaluate every N epochs (the JSON's curve)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json")
@@ -112,7 +140,7 @@ def main() -> int:
     rows = []
     for s in a.scenes:
         for v in variants:
-            r = run_variant(s, v, a.epochs, a.grid, a.seed, a.threads)
+            r = run_variant(s, v, a.epochs, a.grid, a.seed, a.threads, a.ref_grid, a.eval_every)
             rows.append(r)
             print(f"{r['scene']:8s} {v:10s} abs {r['abs_error_scene_units']:.3f}  rel {r['rel_error']:.2%}  "
                   f"(same PDE {r['rel_error_same_pde']:.2%})  train {r['train_time_s']:.0f} s", flush=True)
