@@ -78,9 +78,10 @@ class TrainConfig:
     wall_speed_start: float | None = None
     wall_speed_until: float = 0.5
     #: an exponential moving average of the weights, updated once an epoch (after the rollback
-    #: decision) with this decay (0 = off; 0.9 averages over about the last ten epochs). The
-    #: average is what gets evaluated, checkpointed and returned; with eval_every, the trained
-    #: weights' own error is logged beside it as raw_rel_error
+    #: decision) with this decay, warmed up over the first epochs (0 = off; 0.9 averages over
+    #: about the last ten epochs). The average is what gets evaluated, checkpointed and
+    #: returned; with eval_every, the trained weights' own error is logged beside it as
+    #: raw_rel_error, and their last state is kept in checkpoint_raw.pt
     ema_decay: float = 0.0
 
 

@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.optim.swa_utils import AveragedModel
 from tqdm.auto import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -110,6 +110,18 @@ class PairDraw:
             self.score[idx.cpu()] = rel.nan_to_num(nan=1.0, posinf=1e3).clamp(1e-6, 1e3)
 
 
+def _ema_avg(decay: float) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The moving average's update after n earlier ones: decay, warmed up as min(decay,
+    (1 + n) / (10 + n)), so that a run of a few tens of epochs does not average in its first,
+    far worse weights (a 20-epoch run remembers about its last three)."""
+
+    def avg(averaged: torch.Tensor, current: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        d = min(decay, (1.0 + float(n)) / (10.0 + float(n)))
+        return averaged * d + current * (1.0 - d)
+
+    return avg
+
+
 def train(
     robot: Robot | Sequence[Robot],
     samples: Batch | Sequence[Batch],
@@ -157,9 +169,8 @@ def train(
         raise ValueError("train.wall_speed_start needs speed fields that know their minimum (SpeedField.s_min)")
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=tc.lr)
-    # buffers too: a frozen Fourier matrix averages to itself
-    ema = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc.ema_decay), use_buffers=True)
-           if tc.ema_decay else None)
+    # parameters only: the buffers (Fourier matrix, grid corners) never change, and are copied
+    ema = AveragedModel(model, avg_fn=_ema_avg(tc.ema_decay)) if tc.ema_decay else None
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
                torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]
     clouds = [c.to(device) if c is not None else None for c in clouds]

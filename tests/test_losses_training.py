@@ -775,12 +775,14 @@ def test_rollback_gives_up_after_its_repeats_and_keeps_the_epoch(monkeypatch, re
 
 
 def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path):
-    """train.ema_decay d: after each epoch the average is d * itself + (1 - d) * the trained
-    weights (the first epoch copies them); it is what gets evaluated, saved and returned, and
-    the trained weights' own evaluation is logged as raw_*."""
-    d = 0.7
+    """train.ema_decay d: after epoch k the average is d_k * itself + (1 - d_k) * the trained
+    weights, d_k = min(d, (1 + n) / (10 + n)) after n earlier updates (the first epoch copies
+    them); it is what gets evaluated, saved and returned, and the trained weights' own
+    evaluation is logged as raw_*. A grid model has integer buffers: they are not averaged."""
+    d = 0.3  # warm-up below it for two updates (2 / 11, 3 / 12), then d itself (4 / 13 > 0.3)
     cfg = RunConfig()
-    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16, grid_levels=2, grid_min_res=3,
+                            grid_max_res=6, grid_table_size=50)
     cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 64, 2
     cfg.train.eval_every, cfg.train.ema_decay = 1, d
     b = _free_batch()
@@ -798,7 +800,8 @@ def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path
     w = "trunk.out.weight"
     assert torch.equal(avg[0][w], raw[0][w])
     for k in range(1, 5):
-        assert torch.allclose(avg[k][w], d * avg[k - 1][w] + (1 - d) * raw[k][w], atol=1e-6)
+        dk = min(d, (1 + k) / (10 + k))  # n = k updates before this one
+        assert torch.allclose(avg[k][w], dk * avg[k - 1][w] + (1 - dk) * raw[k][w], atol=1e-6)
     assert not torch.allclose(avg[-1][w], raw[-1][w])
     assert records[-1]["raw_rel_error"] == 1.0 / 9 and records[-1]["rel_error"] == 1.0 / 10
     assert torch.equal(model.state_dict()[w], avg[-1][w])
@@ -806,6 +809,7 @@ def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path
     assert torch.equal(loaded.state_dict()[w], avg[-1][w])
     raw_loaded, _ = load_checkpoint(tmp_path / "run" / "checkpoint_raw.pt")
     assert torch.equal(raw_loaded.state_dict()[w], raw[-1][w])
+    assert model.grid is not None and torch.equal(model.grid.corners, raw_loaded.grid.corners)
     # without an evaluator the average is still what comes back
     cfg.train.eval_every = 0
     model2, _ = train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
