@@ -211,8 +211,8 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         cfg.loss.td_points = 5
         cfg.loss.w_td = 3e-3
         # a moving average of the weights: lower error than the trained weights at every
-        # evaluation of five maze_c runs, 0.05-0.10 points at the end of 250 epochs and 0.5-2
-        # points at mid-run (docs/RESULTS.md 3r; not yet measured on the other scenes)
+        # evaluation of five maze_c runs (ours and NTF), 0.05-0.11 points at the end of 250
+        # epochs and up to 2 points mid-run (docs/RESULTS.md 3r; not yet measured elsewhere)
         cfg.train.ema_decay = 0.9
     if kind == "maze":
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points

@@ -89,8 +89,9 @@ def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, t
                            evaluator=timed if eval_every else None)
     t_train = time.perf_counter() - t0 - spent[0]
     err = evaluate(model)
-    curve = [{"epoch": r["epoch"], "rel_error": r["rel_error"], "spurious_minima": r.get("spurious_minima")}
-             for r in records if "rel_error" in r]
+    # with a weight average (train.ema_decay) rel_error is the average's, raw_rel_error the trained weights'
+    keys = ("rel_error", "spurious_minima", "raw_rel_error", "raw_spurious_minima")
+    curve = [{"epoch": r["epoch"], **{k: r[k] for k in keys if k in r}} for r in records if "rel_error" in r]
     return {"scene": scene.name, "variant": name, "seed": seed, "epochs": len(records), "train_time_s": t_train,
             "grid": grid, "ref_grid": ref_grid or grid, "abs_error_scene_units": err["abs_error"] * scene.scale,
             **err, **({"curve": curve} if curve else {})}
