@@ -171,6 +171,7 @@ def train(
     opt = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=tc.lr)
     # parameters only: the buffers (Fourier matrix, grid corners) never change, and are copied
     ema = AveragedModel(model, avg_fn=_ema_avg(tc.ema_decay)) if tc.ema_decay else None
+    kept = model if ema is None else ema.module  # what is evaluated, saved and returned
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
                torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]
     clouds = [c.to(device) if c is not None else None for c in clouds]
@@ -273,7 +274,6 @@ def train(
             prev_loss = epoch_loss
             if ema is not None:  # once an epoch, after the rollback: a spike is never averaged in
                 ema.update_parameters(model)
-            kept = model if ema is None else ema.module  # what is evaluated, saved and returned
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
@@ -314,8 +314,7 @@ def train(
         # hand back the best evaluated state, which is what the checkpoint holds
         model, _ = load_checkpoint(out / "checkpoint.pt", device=str(device))
     else:
-        if ema is not None:
-            model = ema.module
+        model = kept
         if out:
             save_checkpoint(out / "checkpoint.pt", model, cfg.to_dict(),
                             {"epoch": records[-1]["epoch"] if records else 0})

@@ -71,24 +71,21 @@ def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, t
     samples = make_samples(robot, speed, cfg.samples)
     goals = default_eval_goals(robot)
     refs: dict = {}  # fast marching per goal, solved once for every evaluation
+    spent = {"s": 0.0, "last": None}
 
     def evaluate(m) -> dict:
-        return fmm_error(m, robot, speed, goals, grid, ref_grid=ref_grid, refs=refs)
-
-    spent = [0.0]
-
-    def timed(m) -> dict:
         t = time.perf_counter()
-        e = evaluate(m)
-        spent[0] += time.perf_counter() - t
-        return e
+        spent["last"] = fmm_error(m, robot, speed, goals, grid, ref_grid=ref_grid, refs=refs)
+        spent["s"] += time.perf_counter() - t
+        return spent["last"]
 
     cfg.train.eval_every = eval_every
     t0 = time.perf_counter()
     model, records = train(robot, samples, cfg, progress=False, speed=speed,
-                           evaluator=timed if eval_every else None)
-    t_train = time.perf_counter() - t0 - spent[0]
-    err = evaluate(model)
+                           evaluator=evaluate if eval_every else None)
+    t_train = time.perf_counter() - t0 - spent["s"]
+    # the last epoch is always evaluated, the returned model last of all (the average, if any)
+    err = spent["last"] if eval_every else evaluate(model)
     # with a weight average (train.ema_decay) rel_error is the average's, raw_rel_error the trained weights'
     keys = ("rel_error", "spurious_minima", "raw_rel_error", "raw_spurious_minima")
     curve = [{"epoch": r["epoch"], **{k: r[k] for k in keys if k in r}} for r in records if "rel_error" in r]
