@@ -123,7 +123,7 @@ def cmd_train(args) -> int:
     t0 = time.perf_counter()
     samples = make_samples(robot, speed, cfg.samples)
     t_samples = time.perf_counter() - t0
-    goals = default_eval_goals(robot)
+    goals = default_eval_goals(robot, cfg.train.eval_goals)
     refs: dict = {}  # fast marching per goal, solved at the first evaluation only
     evaluator = ((lambda m: fmm_error(m, robot, speed, goals, cfg.train.eval_grid, ref_grid=cfg.train.eval_ref_grid,
                                       refs=refs)) if cfg.train.eval_every else None)
@@ -243,7 +243,8 @@ def cmd_fmm_error(args) -> int:
         raise UsageError(f"--ref-grid ({args.ref_grid}) must be at least --grid ({args.grid})")
     e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx, ref_grid=args.ref_grid)
     print(json.dumps({"mean_abs_error": e["abs_error"] * run.scene.scale, "mean_rel_error": e["rel_error"],
-                      "spurious_minima": e["spurious_minima"], "grid": args.grid,
+                      "spurious_minima": e["spurious_minima"], "rel_error_per_goal": e["rel_error_per_goal"],
+                      "grid": args.grid,
                       "ref_grid": args.ref_grid or args.grid, "goals": len(goals),
                       "units": "scene"}))
     return 0

@@ -58,6 +58,11 @@ class TrainConfig:
     #: compare with fast marching solved on this finer grid, read at the eval_grid cells (None:
     #: on eval_grid itself, whose own error is several percent in a maze, docs/RESULTS.md 3h)
     eval_ref_grid: int | None = None
+    #: goals of that evaluation (default_eval_goals: the first three are always the same three).
+    #: Ten goals move a maze field's error by up to 0.2 points from its three-goal figure, more
+    #: than most gaps between variants (docs/RESULTS.md 3r); each goal costs one fast-marching
+    #: solve per run and one grid of the field per evaluation
+    eval_goals: int = 3
     #: stop early once the logged relative error against fast marching is below this
     target_rel_error: float | None = None
     #: stop after this many seconds of training (None = run all epochs)
@@ -166,6 +171,9 @@ class RunConfig:
         if er is not None and not (isinstance(er, int) and er >= eg):
             raise ConfigError(f"train.eval_ref_grid must be an integer of at least train.eval_grid ({eg}), or null; "
                               f"got {er!r}")
+        ng = self.train.eval_goals
+        if not (isinstance(ng, int) and ng >= 1):
+            raise ConfigError(f"train.eval_goals must be an integer of at least 1; got {ng!r}")
         vp = self.train.val_pairs
         if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
             raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")

@@ -29,9 +29,11 @@ def field_on_grid(model: TimeField, robot: Robot, goal: np.ndarray, n: int, ctx=
 
 
 def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarray, n: int,
-              ctx=None, ref_grid: int | None = None, refs: dict | None = None) -> dict[str, float]:
+              ctx=None, ref_grid: int | None = None, refs: dict | None = None) -> dict:
     """Mean absolute and relative error of T against fast marching over the reachable free cells,
     averaged over ``goals`` (G, dof); unit time. rel = mean|T - T_fmm| / mean(T_fmm).
+    ``rel_error_per_goal``: the G relative errors that rel_error averages (a list), so that a
+    subset of goals (the first three of default_eval_goals) can be compared with other runs.
 
     ``abs_error``/``rel_error`` use impassable obstacles (the geodesics a planner needs);
     ``*_same_pde`` let fast marching cross obstacles at the slow speed training sees there,
@@ -69,7 +71,9 @@ def fmm_error(model: TimeField, robot: Robot, speed: SpeedField, goals: np.ndarr
             err = np.abs(t[ok] - ref[ok])
             errs["abs_error" + suffix].append(float(err.mean()))
             errs["rel_error" + suffix].append(float(err.mean() / max(ref[ok].mean(), 1e-12)))
-    return {k: float(np.mean(v)) for k, v in errs.items()}
+    out: dict = {k: float(np.mean(v)) for k, v in errs.items()}
+    out["rel_error_per_goal"] = [round(v, 6) for v in errs["rel_error"]]
+    return out
 
 
 def spurious_minima(t: np.ndarray, free: np.ndarray, robot: Robot, goal: np.ndarray, goal_cells: float = 3.0

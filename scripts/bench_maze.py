@@ -56,10 +56,11 @@ VARIANTS: dict[str, dict] = {
 
 
 def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, threads: int | None = None,
-                ref_grid: int | None = None, eval_every: int = 0) -> dict:
+                ref_grid: int | None = None, eval_every: int = 0, goals: int = 3) -> dict:
     """Train one variant and compare its T with fast marching on ``grid`` cells (solved on
-    ``ref_grid`` cells where given). eval_every > 0: also every that many epochs, in ``curve``
-    (the evaluation's time is not counted in train_time_s)."""
+    ``ref_grid`` cells where given) for ``goals`` goals (default_eval_goals). eval_every > 0:
+    also every that many epochs, in ``curve`` (the evaluation's time is not counted in
+    train_time_s)."""
     scene = load_scene(scene_path)
     robot = PointRobot(scene)
     base = defaults_for_kind(scene.kind, robot.dof)
@@ -69,7 +70,8 @@ def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, t
     cfg = RunConfig.from_dict(VARIANTS[name], base)
     speed = SpeedField(robot, cfg.speed, scene.kind)
     samples = make_samples(robot, speed, cfg.samples)
-    goals = default_eval_goals(robot)
+    cfg.train.eval_goals = goals
+    goals = default_eval_goals(robot, goals)
     refs: dict = {}  # fast marching per goal, solved once for every evaluation
     spent = {"s": 0.0, "last": None}
 
@@ -87,7 +89,8 @@ def run_variant(scene_path: str, name: str, epochs: int, grid: int, seed: int, t
     # the last epoch is always evaluated, the returned model last of all (the average, if any)
     err = spent["last"] if eval_every else evaluate(model)
     # with a weight average (train.ema_decay) rel_error is the average's, raw_rel_error the trained weights'
-    keys = ("rel_error", "spurious_minima", "raw_rel_error", "raw_spurious_minima")
+    keys = ("rel_error", "spurious_minima", "rel_error_per_goal", "raw_rel_error", "raw_spurious_minima",
+            "raw_rel_error_per_goal")
     curve = [{"epoch": r["epoch"], **{k: r[k] for k in keys if k in r}} for r in records if "rel_error" in r]
     return {"scene": scene.name, "variant": name, "seed": seed, "epochs": len(records), "train_time_s": t_train,
             "grid": grid, "ref_grid": ref_grid or grid, "abs_error_scene_units": err["abs_error"] * scene.scale,
@@ -118,6 +121,8 @@ def main() -> int:
     ap.add_argument("--ref-grid", type=int, default=None,
                     help="solve fast marching on this many cells, read at --grid's (RESULTS 3h: 1024)")
     ap.add_argument("--eval-every", type=int, default=0, help="also evaluate every N epochs (the JSON's curve)")
+    ap.add_argument("--goals", type=int, default=3,
+                    help="evaluation goals (the first three are always the same; RESULTS 3r used 10 at the end)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json")
@@ -138,7 +143,7 @@ def main() -> int:
     rows = []
     for s in a.scenes:
         for v in variants:
-            r = run_variant(s, v, a.epochs, a.grid, a.seed, a.threads, a.ref_grid, a.eval_every)
+            r = run_variant(s, v, a.epochs, a.grid, a.seed, a.threads, a.ref_grid, a.eval_every, a.goals)
             rows.append(r)
             print(f"{r['scene']:8s} {v:10s} abs {r['abs_error_scene_units']:.3f}  rel {r['rel_error']:.2%}  "
                   f"(same PDE {r['rel_error_same_pde']:.2%})  train {r['train_time_s']:.0f} s", flush=True)

@@ -44,6 +44,24 @@ def test_train_writes_a_complete_run(run, capsys):
     assert json.loads((r / "run.json").read_text())["epochs_run"] == 3
 
 
+def test_train_evaluates_the_configured_goals(tmp_path):
+    """train.eval_goals: the log's evaluation covers that many goals, each one's error beside
+    the mean, and the first goals are those of a shorter evaluation (default_eval_goals)."""
+    (tmp_path / "scene.yaml").write_text(SCENE)
+    logs = {}
+    for n in (1, 3):
+        (tmp_path / f"c{n}.yaml").write_text(TINY.replace("lr: 0.003}", f"lr: 0.003, eval_every: 2, eval_grid: 16, "
+                                                          f"eval_goals: {n}}}"))
+        out = tmp_path / f"run{n}"
+        assert main(["train", str(tmp_path / "scene.yaml"), "--out", str(out), "--config", str(tmp_path / f"c{n}.yaml"),
+                     "--epochs", "2", "--seed", "1", "--quiet"]) == 0
+        logs[n] = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()][-1]
+    per = logs[3]["rel_error_per_goal"]
+    assert len(per) == 3 and np.isclose(np.mean(per), logs[3]["rel_error"], atol=1e-5)
+    assert np.isclose(logs[1]["rel_error_per_goal"][0], per[0], atol=1e-5)  # the same first goal
+    assert len({round(v, 4) for v in per}) == 3
+
+
 def test_train_init_starts_from_a_run(run, capsys, tmp_path):
     import torch
 

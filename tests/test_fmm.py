@@ -287,3 +287,8 @@ def test_fmm_error_solves_each_reference_once_with_a_cache(monkeypatch) -> None:
     again = ev.fmm_error(Straight(), rob, sp, goals, 24, ref_grid=48, refs=refs)
     assert len(calls) == 16 and first == plain == again
     assert plain["rel_error"] > 0.05  # the field is 10 % slow in the open: a real error was measured
+    # the per-goal errors are those the mean is of, in the goals' order
+    per = plain["rel_error_per_goal"]
+    assert len(per) == 2 and np.isclose(np.mean(per), plain["rel_error"], atol=1e-6)
+    alone = ev.fmm_error(Straight(), rob, sp, goals[1:], 24, ref_grid=48, refs=refs)
+    assert np.isclose(per[1], alone["rel_error"], atol=1e-6) and not np.isclose(per[0], per[1])

@@ -465,7 +465,8 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("train: {wall_speed_start: 0.5, wall_speed_until: 1.5}", "wall_speed"),
                                          ("train: {eval_grid: 64, eval_ref_grid: 32}", "eval_ref_grid"),
                                          ("train: {eval_ref_grid: 256.5}", "eval_ref_grid"),
-                                         ("train: {rollback_max_repeats: -1}", "rollback_max_repeats")])
+                                         ("train: {rollback_max_repeats: -1}", "rollback_max_repeats"),
+                                         ("train: {eval_goals: 0}", "eval_goals")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
