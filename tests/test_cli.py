@@ -249,3 +249,20 @@ def test_diag_roadmap_compares_the_roadmap_with_fast_marching(run, tmp_path):
     for r in rows:
         # an upper bound, and a close one: a few percent above converged fast marching
         assert 0.99 < r["ratio_median"] < 1.06 and r["rel_error"] < 0.06 and r["nodes"] > 1000
+
+
+def test_diag_error_by_range_splits_fmm_errors_exactly(run, tmp_path, capsys):
+    """The split's parts add up to the error `ntrl fmm-error` reports, goal by goal."""
+    out = tmp_path / "split.json"
+    p = _script("diag_error_by_range.py", f"a={run / 'run'}", f"b={run / 'run'}", "--grid", "24", "--ref-grid", "48",
+                "--goals", "2", "--json", str(out))
+    assert p.returncode == 0, p.stderr
+    d = json.loads(out.read_text())
+    assert main(["fmm-error", str(run / "run"), "--grid", "24", "--ref-grid", "48", "--goals", "2"]) == 0
+    want = json.loads(capsys.readouterr().out)["rel_error_per_goal"]
+    rows = d["per_goal"]["a"]
+    assert rows == d["per_goal"]["b"] and len(rows) == 2
+    for r, w in zip(rows, want, strict=True):
+        assert np.isclose(r["rel"], w, atol=1e-5)
+        assert np.isclose(r["near_wall"] + r["open"], r["rel"])
+        assert np.isclose(np.mean([r[f"q{j}"] for j in range(4)]), r["rel"], rtol=0.1)  # quartiles ~ equal weights
