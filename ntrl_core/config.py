@@ -151,6 +151,9 @@ class RunConfig:
                               f"1 <= grid_min_res <= grid_max_res and grid_table_size >= 1; got {m.grid_levels!r}, "
                               f"{m.grid_features!r}, {m.grid_min_res!r}, {m.grid_max_res!r}, {m.grid_table_size!r}")
         lc = self.loss
+        if not (lc.lambda_c >= 0 and (lc.lambda_c_end is None or lc.lambda_c_end >= 0)):
+            raise ConfigError(f"loss.lambda_c and loss.lambda_c_end must be >= 0 (lambda_c_end may be null); got "
+                              f"{lc.lambda_c!r}, {lc.lambda_c_end!r}")
         if not (isinstance(lc.rollout_steps, int) and lc.rollout_steps >= 0 and 0 < lc.rollout_share <= 1
                 and (lc.rollout_step is None or lc.rollout_step > 0)
                 and (lc.rollout_huber is None or lc.rollout_huber > 0)):

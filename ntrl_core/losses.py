@@ -46,6 +46,10 @@ class LossConfig:
     w_td: float = 1e-3
     w_normal: float = 1e-3
     lambda_c: float = 0.5
+    #: the causality weight's lambda at the end of a training run: lambda goes from lambda_c to
+    #: this along the learning rate's cosine (train.py), so that the far pairs, which the weight
+    #: discounts by exp(-lambda T), count in full once the near levels are set. None: constant
+    lambda_c_end: float | None = None
     td_step: float = 0.02  # unit lengths (arms: 0.005)
     #: the TD step's cost: "start" charges h / S*(q), the speed where the step begins (the demo);
     #: "path" charges h times the trapezoid mean of 1 / S* at td_points points along the step, so
@@ -180,9 +184,12 @@ def _penalty(r: Tensor, huber: float | None) -> Tensor:
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
-              input_grad: str = "tangent", per_pair: bool = False) -> tuple[Tensor, dict[str, Tensor]]:
+              input_grad: str = "tangent", per_pair: bool = False, lambda_c: float | Tensor | None = None
+              ) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
     per_pair: the logs also hold "per_pair", each pair's detached loss (B,).
+    lambda_c: the causality weight's lambda now (a 0-d tensor, so that a compiled loss is not
+    recompiled as it changes); None: cfg.lambda_c.
 
     lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path".
     input_grad: "tangent" (forward tangents) or "autograd" (double backward) for grad_q T."""
@@ -270,7 +277,8 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
 
     if cfg.causality:
         # a weight, not a target: without the detach the optimiser would just inflate T
-        total = total * torch.exp(-cfg.lambda_c * t.detach())
+        lam = cfg.lambda_c if lambda_c is None else lambda_c
+        total = total * torch.exp(-lam * t.detach())
 
     logs = {k: v.detach().mean() for k, v in parts.items()}
     logs["T_mean"] = t.detach().mean()

@@ -302,6 +302,58 @@ def test_causality_weight_downweights_long_pairs():
     assert 0 < float(loss_c) < float(loss_nc)
 
 
+def test_the_causality_lambda_passed_in_replaces_the_configs():
+    batch, far = _free_batch(), ScaledEuclid(2.0)
+    for lam in (0.0, 0.5, 2.0):
+        want, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False, lambda_c=lam), LO, HI)
+        got, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False, lambda_c=0.5), LO, HI,
+                           lambda_c=torch.tensor(lam))
+        assert float(got) == pytest.approx(float(want), rel=1e-6)
+    # lambda 0 is no weight at all
+    off, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False, causality=False), LO, HI)
+    zero, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False), LO, HI, lambda_c=torch.tensor(0.0))
+    assert float(zero) == pytest.approx(float(off), rel=1e-6)
+
+
+def test_causality_lambda_follows_the_cosine_to_its_end_value():
+    from ntrl_core.train import lambda_c_at
+
+    assert lambda_c_at(0.3, 0.5, None) == 0.5
+    assert lambda_c_at(0.0, 0.5, 0.0) == pytest.approx(0.5)
+    assert lambda_c_at(0.5, 0.5, 0.0) == pytest.approx(0.25)
+    assert lambda_c_at(1.0, 0.5, 0.1) == pytest.approx(0.1)
+    assert lambda_c_at(2.0, 0.5, 0.1) == pytest.approx(0.1)  # past a time budget: stays at the end value
+    lams = [lambda_c_at(f, 0.5, 0.0) for f in np.linspace(0, 1, 9)]
+    assert all(a > b for a, b in zip(lams, lams[1:]))
+
+
+def test_training_with_a_causality_end_value_logs_and_uses_the_scheduled_lambda(tmp_path, monkeypatch):
+    import ntrl_core.train as train_mod
+
+    used = []
+    real = train_mod.ntrl_loss
+
+    def spy(*a, lambda_c=None, **k):
+        used.append(lambda_c)
+        return real(*a, lambda_c=lambda_c, **k)
+
+    monkeypatch.setattr(train_mod, "ntrl_loss", spy)
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    speed = SpeedField(robot, SpeedConfig(), "generic")
+    samples = make_samples(robot, speed, SampleConfig(n_pairs=1000, cache_dir=str(tmp_path)))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 128, 2
+    _, records = train(robot, samples, cfg, progress=False, speed=speed)
+    assert used == [None] * 10 and "lambda_c" not in records[0]  # constant: the config's own lambda
+    used.clear()
+    cfg.loss.lambda_c_end = 0.1
+    _, records = train(robot, samples, cfg, progress=False, speed=speed)
+    lams = [r["lambda_c"] for r in records]
+    assert lams[0] == pytest.approx(0.5) and lams[2] == pytest.approx(0.3) and lams[-1] == pytest.approx(0.1)
+    assert [float(x) for x in used] == pytest.approx([lam for lam in lams for _ in range(2)], abs=2e-6)
+
+
 def test_tiny_training_run_learns_free_space_to_stated_error(tmp_path):
     """Free space with constant speed: T must approach |q_s - q_g| (rel. error below 8 %)."""
     scene = Scene(2, [0, 0], [1, 1])
@@ -466,7 +518,9 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("train: {eval_grid: 64, eval_ref_grid: 32}", "eval_ref_grid"),
                                          ("train: {eval_ref_grid: 256.5}", "eval_ref_grid"),
                                          ("train: {rollback_max_repeats: -1}", "rollback_max_repeats"),
-                                         ("train: {eval_goals: 0}", "eval_goals")])
+                                         ("train: {eval_goals: 0}", "eval_goals"),
+                                         ("loss: {lambda_c_end: -0.1}", "lambda_c"),
+                                         ("loss: {lambda_c: -1}", "lambda_c")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
