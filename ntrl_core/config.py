@@ -223,7 +223,8 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         cfg.loss.w_td = 3e-3
         # a moving average of the weights: lower error than the trained weights at every
         # evaluation of five maze_c runs (ours and NTF), 0.05-0.11 points at the end of 250
-        # epochs and up to 2 points mid-run (docs/RESULTS.md 3r; not yet measured elsewhere)
+        # epochs and up to 2 points mid-run (docs/RESULTS.md 3r); below them too on maze_a and
+        # c3d_0 at the end, level on indoor_0, up to 0.06 points above on maze_b (3t)
         cfg.train.ema_decay = 0.9
     if kind == "maze":
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
