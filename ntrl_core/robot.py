@@ -49,6 +49,8 @@ class Robot(Protocol):
 
     # Optional: ``exact_is_cheap: bool`` (default False): exact_clearance costs no more than
     # clearance on small batches, so the planners' segment certificates call it directly.
+    # Optional: ``exact_segments: bool`` (default False) and ``segments_free(a, b,
+    # min_clearance) -> (N,) bool``: whole segments decided exactly, without sphere tracing.
 
 
 def lipschitz_bound(robot: Robot) -> float:
@@ -96,6 +98,16 @@ class PointRobot:
         """exact_clearance is no dearer than clearance on a few dozen points (true when every
         obstacle's torch distance is exact anyway)."""
         return self.scene.torch_exact
+
+    @property
+    def exact_segments(self) -> bool:
+        """segments_free decides segments exactly (every obstacle kind of the scene can)."""
+        return self.scene.exact_segments
+
+    def segments_free(self, a: np.ndarray, b: np.ndarray, min_clearance: float) -> np.ndarray:
+        """Whether each segment a -> b (N, dof) keeps exact_clearance above min_clearance all
+        along, decided exactly where exact_segments holds -> (N,) bool."""
+        return self.scene.segments_free(a, b, min_clearance + self.radius / self.scene.scale)
 
     def with_obstacles(self, points: np.ndarray, radius: float | None = None) -> PointRobot:
         """The same robot in its scene plus obstacle points (N, dof), scene units, each a ball of

@@ -328,6 +328,38 @@ def test_segments_clear_matches_validate(probes: int) -> None:
     assert (ok == ref).all()
 
 
+def test_segments_clear_among_boxes_is_exact_and_agrees_with_tracing() -> None:
+    """Among boxes a point robot's segments are decided exactly, without exact_clearance calls,
+    with the verdicts of sphere tracing wherever tracing decides them; the shortcut's output
+    on such a scene validates."""
+    from ntrl_core.scene.boxes import Boxes
+
+    rng = np.random.default_rng(4)
+    boxes = Boxes(rng.uniform(-0.4, 0.4, (12, 3)), rng.uniform(0.05, 0.25, (12, 3)))
+    rob = PointRobot(Scene(3, [-0.5] * 3, [0.5] * 3, [boxes]), radius=0.01)
+    assert rob.exact_segments
+    a = rob.scene.sample_free(300, rng, margin=0.02)
+    b = rob.scene.sample_free(300, rng, margin=0.02)
+    traced = segments_clear(rob, a, b, 1e-3, max_rounds=5000, probes=8, exact=False)
+    calls = []
+    exact = rob.exact_clearance
+    rob.exact_clearance = lambda q: (calls.append(len(q)), exact(q))[1]
+    got = segments_clear(rob, a, b, 1e-3, max_rounds=5000, probes=8)
+    assert calls == [] and 0.1 < got.mean() < 0.9
+    np.testing.assert_array_equal(got, traced)
+    rob.exact_clearance = exact
+    shortened = 0
+    for p, q in zip(a[:60], b[:60]):  # two-segment paths through a random midpoint
+        mid = 0.5 * (p + q) + rng.normal(scale=0.2, size=3)
+        path = np.stack([p, np.clip(mid, -0.45, 0.45), q])
+        if not validate_path(rob, path).valid:
+            continue
+        out = shortcut_path(rob, path, ShortcutConfig())
+        assert validate_path(rob, out).valid and path_length(out) <= path_length(path) + 1e-12
+        shortened += path_length(out) < path_length(path) - 1e-9
+    assert shortened >= 5
+
+
 def test_segments_clear_traces_only_the_gaps_the_probes_leave_open() -> None:
     """Segments running along a wall a few thousandths off it: with probes, only the gaps
     between probes are traced, each from its probed ends, so the same verdicts take several
@@ -344,7 +376,7 @@ def test_segments_clear_traces_only_the_gaps_the_probes_leave_open() -> None:
     verdicts, rounds = {}, {}
     for probes in (0, 8):
         calls.clear()
-        verdicts[probes] = segments_clear(rob, a, b, 1e-3, max_rounds=5000, probes=probes).tolist()
+        verdicts[probes] = segments_clear(rob, a, b, 1e-3, max_rounds=5000, probes=probes, exact=False).tolist()
         rounds[probes] = len(calls)
     assert verdicts[0] == verdicts[8] == [True, True, True, False]
     assert rounds[8] * 4 < rounds[0]

@@ -316,13 +316,9 @@ def test_many_boxes_across_chunks_match_brute_force():
     np.testing.assert_array_equal(a.exact_distance(x2), want2)  # the identity frame adds no rounding
 
 
-@pytest.mark.parametrize("dim,rotated", [(3, False), (3, True), (2, False), (2, True)])
-def test_candidate_grid_is_exact_near_surfaces_and_outside_the_grid(dim, rotated):
-    """Large batches meet only their grid cell's candidate boxes: the same distances as against
-    every box, for points on and just off the surfaces (where the nearest box changes), inside
-    boxes, and far outside the grid (those take the all-boxes path in the same call)."""
-    rng = np.random.default_rng(7 + dim)
-    m = 40
+def _random_boxes(rng, m, dim, rotated, centres, sizes):
+    """m boxes with centres and edge lengths uniform in the given ranges, axis-aligned or in
+    random orientations."""
     kw = {}
     if rotated:
         if dim == 3:
@@ -330,7 +326,17 @@ def test_candidate_grid_is_exact_near_surfaces_and_outside_the_grid(dim, rotated
             kw["quaternion"] = q / np.linalg.norm(q, axis=1, keepdims=True)
         else:
             kw["angle"] = rng.uniform(0, np.pi, m)
-    b = Boxes(rng.uniform(0, 10, (m, dim)), rng.uniform(0.1, 2.0, (m, dim)), **kw)
+    return Boxes(rng.uniform(*centres, (m, dim)), rng.uniform(*sizes, (m, dim)), **kw)
+
+
+@pytest.mark.parametrize("dim,rotated", [(3, False), (3, True), (2, False), (2, True)])
+def test_candidate_grid_is_exact_near_surfaces_and_outside_the_grid(dim, rotated):
+    """Large batches meet only their grid cell's candidate boxes: the same distances as against
+    every box, for points on and just off the surfaces (where the nearest box changes), inside
+    boxes, and far outside the grid (those take the all-boxes path in the same call)."""
+    rng = np.random.default_rng(7 + dim)
+    m = 40
+    b = _random_boxes(rng, m, dim, rotated, (0, 10), (0.1, 2.0))
     x = np.concatenate([
         b.surface_samples(3000, rng) + rng.normal(scale=0.02, size=(3000, dim)),
         rng.uniform(-1, 11, (3000, dim)),
@@ -460,3 +466,105 @@ def test_column_reductions_match_numpys(k):
     b = a > -0.5
     np.testing.assert_array_equal(all_columns(b), b.all(axis=1))
     np.testing.assert_array_equal(a, a_before)  # the inputs stay as they were
+
+
+# --- exact segment tests (boxes) ---------------------------------------------------------------
+def _segment_min_sampled(boxes, a, b, n=4001):
+    """Least box distance along segments a -> b (N, dim) at n samples each -> (N,), and the
+    samples' spacing: the true least distance is within half a spacing below it (1-Lipschitz)."""
+    s = np.linspace(0.0, 1.0, n)
+    out = np.array([boxes.exact_distance(p + s[:, None] * (q - p)).min() for p, q in zip(a, b)])
+    return out, np.linalg.norm(b - a, axis=1) / (n - 1)
+
+
+def _grown_box_hits(boxes, a, b, margin):
+    """Reference slab test against each box grown by margin along its axes (a superset of the
+    points within margin): (N,) bool, by dense sampling of the box-frame coordinates."""
+    s = np.linspace(0.0, 1.0, 4001)
+    hit = np.zeros(len(a), dtype=bool)
+    for m in range(len(boxes)):
+        h = 0.5 * boxes.size[m] + margin
+        for i, (p, q) in enumerate(zip(a, b)):
+            local = (p + s[:, None] * (q - p) - boxes.center[m]) @ boxes.rotation[m]
+            hit[i] |= bool(np.all(np.abs(local) < h, axis=1).any())
+    return hit
+
+
+@pytest.mark.parametrize("dim,rotated", [(2, False), (2, True), (3, False), (3, True)])
+def test_box_segments_free_is_exact_past_edges_and_corners(dim, rotated):
+    """Boxes.segments_free against dense samples: a segment counts free exactly when it keeps
+    more than margin from every box, also where it passes a grown corner or edge (the slab test
+    alone would call those blocked) and for segments parallel to a face or of zero length."""
+    rng = np.random.default_rng(11 + dim + 2 * rotated)
+    m = 6
+    boxes = _random_boxes(rng, m, dim, rotated, (-1, 1), (0.2, 0.6))
+    margin = 0.15  # large, so that many segments pass between the grown and the rounded boxes
+    # segments through the region of a random corner, plus axis-parallel and degenerate ones
+    k = boxes.corners()[rng.integers(0, m, 300), rng.integers(0, 2 ** dim, 300)]
+    a = k + rng.normal(scale=0.3, size=(300, dim))
+    b = k + rng.normal(scale=0.3, size=(300, dim))
+    b[:40, 0] = a[:40, 0]  # parallel to the first axis' planes (exact in the axis-aligned case)
+    b[40:50] = a[40:50]  # zero length: the point's own clearance decides
+    # and segments that pass corners across their diagonal, between 0.9 and 1.5 margins out
+    # (inside the grown box up to sqrt(dim) margins)
+    box, corner = rng.integers(0, m, 100), rng.integers(0, 2 ** dim, 100)
+    k = boxes.corners()[box, corner]
+    out = (k - boxes.center[box]) / np.linalg.norm(k - boxes.center[box], axis=1, keepdims=True)
+    w = rng.normal(size=(100, dim))
+    w -= (w * out).sum(1, keepdims=True) * out
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    p0 = k + rng.uniform(0.9, 1.5, (100, 1)) * margin * out
+    a = np.concatenate([a, p0 - rng.uniform(0.05, 0.3, (100, 1)) * w])
+    b = np.concatenate([b, p0 + rng.uniform(0.05, 0.3, (100, 1)) * w])
+    got = boxes.segments_free(a, b, margin)
+    least, spacing = _segment_min_sampled(boxes, a, b)
+    decided = np.abs(least - margin) > spacing  # (the rest sit on the margin within sampling)
+    assert decided.mean() > 0.95
+    np.testing.assert_array_equal(got[decided], (least > margin)[decided])
+    past_corners = got & _grown_box_hits(boxes, a, b, margin)
+    assert past_corners.sum() >= 10  # the exact distance was needed, and it freed them
+    assert (got[40:50] == (boxes.exact_distance(a[40:50]) > margin)).all()
+
+
+def test_segment_box_distance_matches_dense_samples():
+    from ntrl_core.scene.boxes import _segment_box_distance
+
+    rng = np.random.default_rng(5)
+    for dim in (2, 3):
+        h = rng.uniform(0.1, 0.5, (dim, 200))
+        a = rng.uniform(-1.5, 1.5, (dim, 200))
+        d = rng.normal(size=(dim, 200))
+        d[0, :30] = 0.0  # parallel to the first axis' faces
+        d[:, 30:40] = 0.0  # points
+        got = _segment_box_distance(a, d, h)
+        s = np.linspace(0.0, 1.0, 20001)
+        for i in range(200):
+            p = a[:, i, None] + s * d[:, i, None]  # (dim, samples)
+            q = np.maximum(np.abs(p) - h[:, i, None], 0.0)
+            out = np.sqrt((q ** 2).sum(0))
+            inside = np.all(np.abs(p) <= h[:, i, None], axis=0)
+            want = 0.0 if inside.any() else out.min()
+            tol = np.linalg.norm(d[:, i]) / 20000
+            assert want - tol - 1e-12 <= got[i] <= want + 1e-12, (dim, i)
+
+
+def test_scene_segments_free_walls_radius_and_kinds():
+    """Scene.segments_free: unit coordinates, the walls by the ends, the robot's radius added to
+    the margin; scenes with an obstacle kind that has no exact segment test say so."""
+    from ntrl_core.robot import PointRobot
+
+    sc = Scene(2, [0, 0], [4, 2], [Boxes([[2.0, 1.0]], [[0.4, 0.4]])])
+    assert sc.exact_segments
+    u = sc.to_unit(np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 1.0], [0.05, 0.5], [0.5, 1.5]]))
+    v = sc.to_unit(np.array([[3.5, 0.5], [3.5, 1.5], [3.5, 1.0], [0.05, 1.5], [3.5, 1.5]]))
+    # clear below the box; across it; straight through it; 0.05 from the left wall; above it
+    np.testing.assert_array_equal(sc.segments_free(u, v, 0.01 / sc.scale), [True, False, False, True, True])
+    np.testing.assert_array_equal(sc.segments_free(u, v, 0.1 / sc.scale), [True, False, False, False, True])
+    rob = PointRobot(sc, radius=0.35)  # the box's lower face is 0.2 above the first segment
+    np.testing.assert_array_equal(rob.segments_free(u[:1], v[:1], 0.0), [False])
+    assert PointRobot(sc, radius=0.15).segments_free(u[:1], v[:1], 0.01 / sc.scale)[0]
+    occ = np.zeros((4, 4), dtype=bool)
+    img = Scene(2, [0, 0], [1, 1], [OccupancyImage(occ, [0, 0], [1, 1])])
+    assert not img.exact_segments and not PointRobot(img).exact_segments
+    with pytest.raises(NotImplementedError):
+        img.segments_free(u, v, 0.0)

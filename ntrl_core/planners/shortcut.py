@@ -1,8 +1,10 @@
 """Path shortcutting against the exact geometry, with batched certified segment checks.
 
-``segments_clear`` sphere-traces many segments at once (from both ends, one exact_clearance call
-per round for all of them), the same certificate validate_path uses; a first call at a few probe
-points settles the plainly blocked and the plainly clear ones. ``shortcut_path`` then keeps a
+``segments_clear`` decides many segments at once: in closed form where the robot has an exact
+segment test (a point among boxes, Robot.segments_free), otherwise by sphere tracing (from both
+ends, one exact_clearance call per round for all of them), the same certificate validate_path
+uses, after a first call at a few probe points settles the plainly blocked and the plainly clear
+ones. ``shortcut_path`` then keeps a
 subset of the path's vertices (on short paths the shortest polyline through the vertex pairs
 that one batched check clears; on long ones, greedily, the farthest vertex each kept one sees),
 cuts the corners left with windowed passes (the shortest polyline through the clear pairs of
@@ -27,6 +29,10 @@ class ShortcutConfig:
     #: clearance every new segment must keep (unit lengths); above validate_path's 1e-6 so that
     #: shortcuts do not graze obstacles (which also makes the certified check cheap)
     min_clearance: float = 1e-3
+    #: decide segments by the robot's exact test where it has one (Robot.segments_free: a point
+    #: among boxes) instead of sphere tracing: shortcutting in half the time indoors, the same
+    #: verdicts (docs/RESULTS.md 2p)
+    exact: bool = True
     #: sphere-tracing rounds per batched check; segments not finished by then count as blocked
     max_rounds: int = 300
     #: inner points per segment probed in one call before tracing (segments_clear)
@@ -77,10 +83,13 @@ def unit_fractions(n: int) -> np.ndarray:
 
 def segments_clear(
     robot: Robot, a: np.ndarray, b: np.ndarray, min_clearance: float = 1e-6, max_rounds: int = 300,
-    probes: int = 0,
+    probes: int = 0, exact: bool = True,
 ) -> np.ndarray:
     """Certify straight segments a[m] -> b[m]. a, b: (M, dof) -> (M,) bool (True: clear).
 
+    exact and a robot with exact_segments (a point among boxes): decided exactly in one call
+    (Robot.segments_free), without tracing; there shortcutting takes 0.5-0.6x the time
+    (docs/RESULTS.md 2p). Otherwise:
     Traces from both ends; clearance c at a point certifies the ball of radius c / L around it.
     probes > 0: first one exact clearance call at the ends and that many evenly spaced inner
     points per segment. A segment with a point at or under min_clearance is blocked, and one whose
@@ -94,6 +103,8 @@ def segments_clear(
     ok = np.zeros(M, dtype=bool)
     if M == 0:
         return ok
+    if exact and getattr(robot, "exact_segments", False):
+        return robot.segments_free(a, b, min_clearance)
     L = lipschitz_bound(robot)
     lo, hi = robot.lower - 1e-9, robot.upper + 1e-9
     inb = np.all((a >= lo) & (a <= hi) & (b >= lo) & (b <= hi), axis=1)  # bounds are a box: convex
@@ -158,7 +169,7 @@ def _greedy(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarray:
             j = N - 1
         else:
             a = np.repeat(path[i][None], len(js), 0)
-            clear = segments_clear(robot, a, path[js], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+            clear = segments_clear(robot, a, path[js], cfg.min_clearance, cfg.max_rounds, cfg.probes, cfg.exact)
             clear[0] = True  # the input's own segment: keeps validity of a valid input
             j = int(js[np.nonzero(clear)[0][-1]])
         keep.append(j)
@@ -170,7 +181,7 @@ def _all_pairs(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndarra
     """The shortest polyline through path's vertices, in order, over the segments that one
     batched check certifies (and the input's own segments, which keep a valid input valid)."""
     i, j = np.triu_indices(len(path), k=2)
-    clear = segments_clear(robot, path[i], path[j], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+    clear = segments_clear(robot, path[i], path[j], cfg.min_clearance, cfg.max_rounds, cfg.probes, cfg.exact)
     return path[_shortest_forward(path, i, j, clear)]
 
 
@@ -224,7 +235,7 @@ def _window_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig) -> np.ndar
     a, b = a[apart], b[apart]
     if len(a) == 0:
         return path
-    clear = segments_clear(robot, dense[a], dense[b], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+    clear = segments_clear(robot, dense[a], dense[b], cfg.min_clearance, cfg.max_rounds, cfg.probes, cfg.exact)
     keep = _shortest_forward(dense, a, b, clear)
     out = dense[keep]
     # drop the dense points the polyline passes straight through (on one input segment)
@@ -263,7 +274,7 @@ def _random_pass(robot: Robot, path: np.ndarray, cfg: ShortcutConfig, rng: np.ra
     ci = np.nonzero(cand)[0]
     if len(ci) == 0:
         return path
-    ok = segments_clear(robot, p1[ci], p2[ci], cfg.min_clearance, cfg.max_rounds, cfg.probes)
+    ok = segments_clear(robot, p1[ci], p2[ci], cfg.min_clearance, cfg.max_rounds, cfg.probes, cfg.exact)
     if not ok.any():
         return path
     chosen: list[int] = []

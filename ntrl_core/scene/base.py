@@ -74,6 +74,9 @@ class Obstacle(Protocol):
     dim: int
     #: (optional, default False) distance() gives exact_distance's values, so that Scene may
     #: answer small no-grad queries with exact_distance instead
+    #: (optional) segments_free(a, b, margin) -> (N,) bool: whether each segment a -> b (N, dim)
+    #: keeps more than margin from the obstacle, decided exactly (Boxes); Scene.segments_free
+    #: needs it of every obstacle
 
     def distance(self, x: Tensor) -> Tensor:
         """Signed distance to the obstacle, negative inside. x: (B, dim) -> (B,). Differentiable in x."""
@@ -201,6 +204,32 @@ class Scene:
             for ob in self.obstacles:
                 d = np.minimum(d, ob.exact_distance(x) / self.scale)
         return d
+
+    @property
+    def exact_segments(self) -> bool:
+        """segments_free can answer: every obstacle kind has an exact segment test."""
+        return all(hasattr(ob, "segments_free") for ob in self.obstacles)
+
+    def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
+        """Whether the whole segment a -> b keeps a clearance above margin, decided exactly
+        (no sampling) where exact_segments holds. a, b: (N, dim) unit coords -> (N,) bool."""
+        if not self.exact_segments:
+            raise NotImplementedError("an obstacle kind of this scene has no exact segment test")
+        a = np.asarray(a, dtype=np.float64).reshape(-1, self.dim)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, self.dim)
+        # the walls bound a box, which is convex: the segment keeps off them if its ends do
+        free = all_columns((np.minimum(a, b) > self._ulo + margin) & (np.maximum(a, b) < self._uhi - margin))
+        if self.obstacles:
+            idx = None if free.all() else np.nonzero(free)[0]
+            ua, ub = (a, b) if idx is None else (a[idx], b[idx])
+            xa, xb = ua * self._scale + self._center, ub * self._scale + self._center
+            ok = self.obstacles[0].segments_free(xa, xb, margin * self._scale)
+            for ob in self.obstacles[1:]:
+                ok &= ob.segments_free(xa, xb, margin * self._scale)
+            if idx is None:
+                return ok
+            free[idx] = ok
+        return free
 
     def is_free(self, u: np.ndarray) -> np.ndarray:
         """Exact occupancy test, cheaper than the clearance where the obstacle kind allows
