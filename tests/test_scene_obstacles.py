@@ -527,7 +527,7 @@ def test_box_segments_free_is_exact_past_edges_and_corners(dim, rotated):
 
 
 def test_segment_box_distance_matches_dense_samples():
-    from ntrl_core.scene.boxes import _segment_box_distance
+    from ntrl_core.scene.segments import segment_box_distance
 
     rng = np.random.default_rng(5)
     for dim in (2, 3):
@@ -536,7 +536,7 @@ def test_segment_box_distance_matches_dense_samples():
         d = rng.normal(size=(dim, 200))
         d[0, :30] = 0.0  # parallel to the first axis' faces
         d[:, 30:40] = 0.0  # points
-        got = _segment_box_distance(a, d, h)
+        got = segment_box_distance(a, d, h)
         s = np.linspace(0.0, 1.0, 20001)
         for i in range(200):
             p = a[:, i, None] + s * d[:, i, None]  # (dim, samples)
@@ -564,7 +564,37 @@ def test_scene_segments_free_walls_radius_and_kinds():
     np.testing.assert_array_equal(rob.segments_free(u[:1], v[:1], 0.0), [False])
     assert PointRobot(sc, radius=0.15).segments_free(u[:1], v[:1], 0.01 / sc.scale)[0]
     occ = np.zeros((4, 4), dtype=bool)
-    img = Scene(2, [0, 0], [1, 1], [OccupancyImage(occ, [0, 0], [1, 1])])
-    assert not img.exact_segments and not PointRobot(img).exact_segments
+    mixed = Scene(2, [0, 0], [1, 1], [OccupancyImage(occ, [0, 0], [1, 1]), Boxes([[0.5, 0.5]], [[0.1, 0.1]])])
+    assert mixed.exact_segments
+    cloud = Scene(2, [0, 0], [4, 2], [Boxes([[2.0, 1.0]], [[0.4, 0.4]]), PointCloud(np.array([[1.0, 1.0]]), 0.1)])
+    assert not cloud.exact_segments and not PointRobot(cloud).exact_segments
     with pytest.raises(NotImplementedError):
-        img.segments_free(u, v, 0.0)
+        cloud.segments_free(u, v, 0.0)
+
+
+@pytest.mark.parametrize("shape,upper", [((12, 12), (3.0, 3.0)), ((9, 15), (2.0, 5.0))])
+def test_image_segments_free_is_exact(shape, upper):
+    """OccupancyImage.segments_free against dense samples: segments between random points (some
+    inside obstacles), through the region of pixel corners, along pixel edges, of zero length,
+    and leaving the image; square and non-square pixels."""
+    rng = np.random.default_rng(shape[0])
+    occ = rng.uniform(size=shape) < 0.3
+    im = OccupancyImage(occ, [0.0, 0.0], upper)
+    margin = 0.4 * im.pixel.min()
+    a = rng.uniform([-0.3, -0.3], np.add(upper, 0.3), (400, 2))
+    b = a + rng.normal(scale=0.6, size=(400, 2))
+    corners = np.stack(np.meshgrid(np.arange(shape[1] + 1) * im.pixel[0], np.arange(shape[0] + 1) * im.pixel[1]), -1)
+    k = corners.reshape(-1, 2)[rng.integers(0, (shape[0] + 1) * (shape[1] + 1), 150)]
+    w = rng.normal(size=(150, 2))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    off = rng.uniform(0.8, 1.5, (150, 1)) * margin * np.sign(rng.normal(size=(150, 2)))
+    a[:150], b[:150] = k + off - 0.3 * w, k + off + 0.3 * w  # past corners, about margin out
+    b[150:180, 1] = a[150:180, 1] = np.round(a[150:180, 1] / im.pixel[1]) * im.pixel[1]  # along edges
+    b[180:190] = a[180:190]  # points
+    got = im.segments_free(a, b, margin)
+    least, spacing = _segment_min_sampled(im, a, b)
+    decided = np.abs(least - margin) > spacing
+    assert decided.mean() > 0.95 and 0.1 < got.mean() < 0.9
+    np.testing.assert_array_equal(got[decided], (least > margin)[decided])
+    empty = OccupancyImage(np.zeros(shape, dtype=bool), [0.0, 0.0], upper)
+    assert empty.segments_free(a, b, margin).all()

@@ -1,7 +1,7 @@
 """Path shortcutting against the exact geometry, with batched certified segment checks.
 
 ``segments_clear`` decides many segments at once: in closed form where the robot has an exact
-segment test (a point among boxes, Robot.segments_free), otherwise by sphere tracing (from both
+segment test (a point among boxes and occupancy images, Robot.segments_free), otherwise by sphere tracing (from both
 ends, one exact_clearance call per round for all of them), the same certificate validate_path
 uses, after a first call at a few probe points settles the plainly blocked and the plainly clear
 ones. ``shortcut_path`` then keeps a
@@ -30,8 +30,8 @@ class ShortcutConfig:
     #: shortcuts do not graze obstacles (which also makes the certified check cheap)
     min_clearance: float = 1e-3
     #: decide segments by the robot's exact test where it has one (Robot.segments_free: a point
-    #: among boxes) instead of sphere tracing: shortcutting in half the time indoors, the same
-    #: verdicts (docs/RESULTS.md 2p)
+    #: among boxes and occupancy images) instead of sphere tracing: shortcutting in 0.4-0.6x
+    #: the time indoors, on C3D and in the maze, the same verdicts (docs/RESULTS.md 2p)
     exact: bool = True
     #: sphere-tracing rounds per batched check; segments not finished by then count as blocked
     max_rounds: int = 300
@@ -87,9 +87,9 @@ def segments_clear(
 ) -> np.ndarray:
     """Certify straight segments a[m] -> b[m]. a, b: (M, dof) -> (M,) bool (True: clear).
 
-    exact and a robot with exact_segments (a point among boxes): decided exactly in one call
-    (Robot.segments_free), without tracing; there shortcutting takes 0.5-0.6x the time
-    (docs/RESULTS.md 2p). Otherwise:
+    exact and a robot with exact_segments (a point among boxes and occupancy images): decided
+    exactly in one call (Robot.segments_free), without tracing; there shortcutting takes 0.4-0.6x
+    the time (docs/RESULTS.md 2p). Otherwise:
     Traces from both ends; clearance c at a point certifies the ball of radius c / L around it.
     probes > 0: first one exact clearance call at the ends and that many evenly spaced inner
     points per segment. A segment with a point at or under min_clearance is blocked, and one whose

@@ -75,7 +75,8 @@ class Obstacle(Protocol):
     #: (optional, default False) distance() gives exact_distance's values, so that Scene may
     #: answer small no-grad queries with exact_distance instead
     #: (optional) segments_free(a, b, margin) -> (N,) bool: whether each segment a -> b (N, dim)
-    #: keeps more than margin from the obstacle, decided exactly (Boxes); Scene.segments_free
+    #: keeps more than margin from the obstacle, decided exactly (Boxes, OccupancyImage);
+    #: Scene.segments_free
     #: needs it of every obstacle
 
     def distance(self, x: Tensor) -> Tensor:

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from .base import SceneError, all_columns
+from .segments import segments_clear_of_boxes
 
 #: (points x boxes) elements per chunk of exact_distance
 _CHUNK_ELEMS = 1 << 16
@@ -16,8 +17,6 @@ _GRID_MIN_PAIRS = 3000
 _GRID_MIN_BOXES = 8
 #: cells of the candidate grid along the longest axis of the boxes' extent
 _GRID_CELLS = 24
-#: segments_free: shorter direction components (scene units) count as this long
-_TINY = 1e-12
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -228,14 +227,7 @@ class Boxes:
 
     def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
         """Whether each segment a -> b stays farther than margin from every box, decided exactly
-        (no sampling). a, b: (N, dim) scene units -> (N,) bool.
-
-        Slab tests against each box grown by margin along its own axes, which holds every point
-        within margin of it, and grown by margin / sqrt(dim), which every point of holds within
-        margin of it: a segment that misses the first keeps clear of the box, one that meets the
-        second does not. The few (segment, box) pairs between the two, past a grown edge or
-        corner, get their exact distance (``_segment_box_distance``).
-        """
+        (no sampling; scene/segments.py). a, b: (N, dim) scene units -> (N,) bool."""
         a = np.asarray(a, dtype=np.float64).reshape(-1, self.dim)
         b = np.asarray(b, dtype=np.float64).reshape(-1, self.dim)
         out = np.empty(len(a), dtype=bool)
@@ -243,10 +235,6 @@ class Boxes:
         slab = self._cache.get("slab")
         if slab is None:  # (dim, 1, M) half sizes and offsets
             slab = self._cache["slab"] = (np.stack(half)[:, None, :], np.stack(off)[:, None, :])
-        # directions under _TINY become _TINY (no division by zero, no overflow); the outer slabs
-        # grow and the inner ones shrink by 2 _TINY to cover the difference
-        h_out = slab[0] + (margin + 2 * _TINY)
-        h_in = slab[0] + (margin / np.sqrt(self.dim) - 2 * _TINY)
         step = max(1, _CHUNK_ELEMS // len(self))
         for i in range(0, len(a), step):
             pa, pb = a[i : i + step], b[i : i + step]
@@ -257,20 +245,7 @@ class Boxes:
             else:
                 ca = pa.T[:, :, None] - slab[1]
                 d = (pb - pa).T[:, :, None]
-            inv = 1.0 / np.where(np.abs(d) < _TINY, _TINY, d)
-            near = _slab_hits(ca, inv, h_out)  # (n, M)
-            free = ~near.any(axis=1)
-            rows = np.nonzero(~free)[0]
-            if len(rows):  # blocked, unless no inner box is met and every near box is far enough
-                inner = _slab_hits(ca[:, rows], inv[:, rows], h_in).any(axis=1)
-                open_rows = rows[~inner]
-                if len(open_rows):  # past grown edges or corners only: exact distances decide
-                    pr, bi = np.nonzero(near[open_rows])
-                    pi = open_rows[pr]
-                    dd = d[:, pi, bi if d.shape[2] > 1 else 0]
-                    close = _segment_box_distance(ca[:, pi, bi], dd, slab[0][:, 0, bi]) <= margin
-                    free[open_rows] = np.bincount(pr, weights=close, minlength=len(open_rows)) == 0
-            out[i : i + step] = free
+            out[i : i + step] = segments_clear_of_boxes(ca, d, slab[0], margin, np.arange(len(pa))[:, None], len(pa))
         return out
 
     def _all_boxes_one(self, i: int, x: np.ndarray) -> np.ndarray:
@@ -318,41 +293,6 @@ class Boxes:
         u[np.arange(n), axis] = np.where(side == 1, 0.5, -0.5)
         local = u * self.size[box]
         return self.center[box] + np.einsum("ne,nde->nd", local, self.rotation[box])
-
-
-def _slab_hits(ca: np.ndarray, inv: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Whether segments meet boxes of half sizes h, all in box frames: start coordinates ca
-    (dim, n, M), reciprocal directions inv (dim, n, M or 1), h (dim, 1, M) -> (n, M) bool."""
-    lo, hi = (-h - ca) * inv, (h - ca) * inv
-    enter = np.minimum(lo, hi).max(axis=0)  # the segment's t inside each box
-    leave = np.maximum(lo, hi).min(axis=0)
-    np.maximum(enter, 0.0, out=enter)
-    np.minimum(leave, 1.0, out=leave)
-    return enter <= leave
-
-
-def _segment_box_distance(a: np.ndarray, d: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Exact distance from segments a + s d, s in [0, 1], to centred boxes of half sizes h, all
-    (dim, n) in the box frames -> (n,).
-
-    The squared distance is convex in s and, between the s where a coordinate crosses a face
-    plane, a quadratic: the minimum is the least of each piece's vertex, clamped to the piece.
-    """
-    dim, n = a.shape
-    moves = np.tile(d != 0, (2, 1))  # a coordinate that does not move crosses no plane
-    dd = np.where(d != 0, d, 1.0)
-    cross = np.where(moves, np.clip(np.concatenate([(-h - a) / dd, (h - a) / dd]), 0.0, 1.0), 0.0)
-    s = np.sort(np.concatenate([np.zeros((1, n)), cross, np.ones((1, n))]), axis=0)  # (2 dim + 2, n)
-    lo, hi = s[:-1], s[1:]
-    p = a[:, None] + 0.5 * (lo + hi)[None] * d[:, None]  # (dim, pieces, n): each piece's middle
-    side = np.where(p > h[:, None], 1.0, np.where(p < -h[:, None], -1.0, 0.0))  # faces outside
-    off = a[:, None] - side * h[:, None]  # on the piece: excess_k = off_k + s d_k where side != 0
-    dk = np.where(side != 0, d[:, None], 0.0)
-    num, den = (dk * off).sum(axis=0), (dk * dk).sum(axis=0)
-    vertex = np.where(den > 0, -num / np.where(den > 0, den, 1.0), lo)
-    t = np.clip(vertex, lo, hi)  # (pieces, n)
-    q = np.abs(a[:, None] + t[None] * d[:, None]) - h[:, None]
-    return np.sqrt((np.maximum(q, 0.0) ** 2).sum(axis=0)).min(axis=0)
 
 
 class _CandidateGrid:

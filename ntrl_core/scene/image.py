@@ -15,6 +15,7 @@ certified exact, otherwise the query is repeated with a larger k. Exact for any 
 """
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from .base import SceneError, query_workers
+from .segments import segments_clear_of_boxes
 
 _K0 = 8
 
@@ -168,6 +170,41 @@ class OccupancyImage:
         """Exact signed distance in float64. x: (N, 2) -> (N,); +inf for an image with no obstacles."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, 2)
         return self._query(x)[2]
+
+    def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
+        """Whether each segment a -> b keeps more than margin from every obstacle pixel, decided
+        exactly (scene/segments.py). a, b: (N, 2) scene units -> (N,) bool.
+
+        A segment between two free points that comes within margin of the obstacles comes that
+        close to a boundary pixel (the nearest obstacle point of a free point lies on one, as for
+        the distance), so only the boundary pixels whose centres lie within half the segment's
+        length plus margin plus R of its middle are tested.
+        """
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+        out = ~(self.inside(a) | self.inside(b))
+        if self._obs_tree is None or not out.any():
+            return out
+        # points at half a pixel's spacing along them: one inside an obstacle blocks its
+        # segment at a pixel lookup's cost (most blocked segments of a maze cross a wall)
+        idx = np.nonzero(out)[0]
+        n = np.ceil(np.linalg.norm(b[idx] - a[idx], axis=1) / (0.5 * self.pixel.min())).astype(np.intp)
+        seg = np.repeat(idx, n)
+        t = (np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n) + 0.5) / np.repeat(n, n)
+        hit = self.inside(a[seg] + t[:, None] * (b[seg] - a[seg]))
+        out[seg[hit]] = False
+        idx = np.nonzero(out)[0]
+        if len(idx) == 0:
+            return out
+        a, b = a[idx], b[idx]
+        r = 0.5 * np.linalg.norm(b - a, axis=1) + (self.radius + margin) * (1 + 1e-9) + 1e-12
+        near = self._obs_tree.query_ball_point(0.5 * (a + b), r, workers=query_workers(len(idx)))
+        counts = np.fromiter(map(len, near), dtype=np.intp, count=len(near))
+        pix = np.fromiter(itertools.chain.from_iterable(near), dtype=np.intp, count=int(counts.sum()))
+        seg = np.repeat(np.arange(len(idx)), counts)
+        ca = (a[seg] - self._obs_c[pix]).T  # (2, pairs): the segments' starts in the pixels' frames
+        out[idx] = segments_clear_of_boxes(ca, (b - a)[seg].T, self.half[:, None], margin, seg, len(idx))
+        return out
 
     def distance(self, x: Tensor) -> Tensor:
         """Signed distance, exact and differentiable. x: (B, 2) -> (B,).
