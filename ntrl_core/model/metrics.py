@@ -145,11 +145,12 @@ METRICS: dict[str, type[nn.Module]] = {
 }
 
 
-def make_metric(name: str, latent: int, scale: float) -> nn.Module:
-    """A metric over a latent of ``latent`` entries (16 x 16 = 256 by default)."""
+def make_metric(name: str, latent: int, scale: float, sharpness: float = 10.0) -> nn.Module:
+    """A metric over a latent of ``latent`` entries (16 x 16 = 256 by default); sharpness: the
+    L1-of-L-infinity metric's soft maximum (its k)."""
     side = int(round(math.sqrt(latent)))
     if name == "l1linf":
-        return L1LInf(side, latent // side, scale)
+        return L1LInf(side, latent // side, scale, sharpness)
     if name in ("iqe", "pqe"):
         return METRICS[name](side, latent // side, scale)
     if name not in METRICS:

@@ -45,6 +45,8 @@ class ModelConfig:
     blocks: int = 2
     latent: int = 256  # a x b = 16 x 16
     scale: float = 0.2  # c: 0.2 point robots, 0.1 arms
+    #: k of the L1-of-L-infinity metric's soft maximum, (logsumexp(k d) - ln b) / k: the demo's 10
+    sharpness: float = 10.0
     #: T = |q_s - q_g| + D(f(q_s), f(q_g)): the exact lower bound (speed <= 1) built in, D learns
     #: the excess; a sum of metrics is a metric. Off by default until measured (docs/RESULTS.md).
     euclidean_prior: bool = False
@@ -73,7 +75,7 @@ class TimeField(nn.Module):
         self.attention = CrossAttention(fin, cfg.token_dim, cfg.heads) if cfg.point_cloud else None
         self.trunk = PirateTrunk(fin, cfg.width, cfg.blocks, cfg.latent)
         if cfg.kind == "metric":
-            self.metric = make_metric(cfg.metric, cfg.latent, cfg.scale)
+            self.metric = make_metric(cfg.metric, cfg.latent, cfg.scale, cfg.sharpness)
             self.tau = None
         elif cfg.kind == "ntf":
             self.metric = None
