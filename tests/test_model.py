@@ -1,6 +1,7 @@
 """Time-field network: metric properties, input gradients (tangent path vs autograd vs finite
 differences), point-cloud conditioning."""
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -239,7 +240,7 @@ GRID = {"grid_levels": 3, "grid_min_res": 3, "grid_max_res": 12, "grid_table_siz
 
 @pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64}),
                                     (2, {"sigma_high": 6.0}), (2, GRID), (3, GRID), (2, {"n_freq": 80}),
-                                    (3, {**GRID, "n_freq": 64})])
+                                    (3, {**GRID, "n_freq": 64}), (2, {"sharpness": 30.0})])
 @pytest.mark.parametrize("n", [7, 20])
 def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
     """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
@@ -403,3 +404,24 @@ def test_a_grid_cell_moves_the_field_only_where_it_is_read():
         after = m.embed(q)
     moved = (after - before).abs().amax(-1)
     assert moved[0] > 1e-3 and float(moved[1:].max()) == 0.0
+
+
+def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():
+    """ModelConfig.sharpness is the metric's k: the group maximum comes closer to the hard
+    maximum as it grows; mazes default to 30, the other kinds keep the demo's 10, and a saved
+    model config without the field (runs before it existed) loads with 10."""
+    from ntrl_core.config import defaults_for_kind
+
+    x = torch.zeros(1, 64)
+    y = torch.zeros(1, 64)
+    y[0, ::8] = 0.1  # one entry per group of 8 differs: the hard L1-of-L-infinity is 8 * 0.1 * c
+    t = {k: float(TimeField(2, ModelConfig(**{**SMALL, "sharpness": k})).metric(x, y)) for k in (10.0, 30.0, 1000.0)}
+    hard = 8 * 0.1 * 0.2
+    # the soft maximum of one 0.1 among seven zeros: (log(e^(0.1 k) + 7) - log 8) / k
+    assert t[10.0] < 0.25 * hard and t[10.0] < t[30.0] < t[1000.0] < hard and hard - t[1000.0] < 0.03 * hard
+    assert TimeField(2, ModelConfig(**{**SMALL, "sharpness": 30.0})).metric.k == 30.0
+    assert defaults_for_kind("maze", 2).model.sharpness == 30.0
+    assert defaults_for_kind("indoor", 3).model.sharpness == defaults_for_kind("c3d", 3).model.sharpness == 10.0
+    assert defaults_for_kind("arm", 7).model.sharpness == defaults_for_kind("generic", 2).model.sharpness == 10.0
+    old = {k: v for k, v in asdict(ModelConfig()).items() if k != "sharpness"}
+    assert ModelConfig(**old).sharpness == 10.0
