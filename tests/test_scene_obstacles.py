@@ -468,12 +468,12 @@ def test_column_reductions_match_numpys(k):
     np.testing.assert_array_equal(a, a_before)  # the inputs stay as they were
 
 
-# --- exact segment tests (boxes) ---------------------------------------------------------------
-def _segment_min_sampled(boxes, a, b, n=4001):
-    """Least box distance along segments a -> b (N, dim) at n samples each -> (N,), and the
-    samples' spacing: the true least distance is within half a spacing below it (1-Lipschitz)."""
+# --- exact segment tests (boxes, images) -------------------------------------------------------
+def _segment_min_sampled(ob, a, b, n=4001):
+    """Least distance to obstacle ob along segments a -> b (N, dim) at n samples each -> (N,),
+    and the samples' spacing: the true least distance is within half a spacing below it."""
     s = np.linspace(0.0, 1.0, n)
-    out = np.array([boxes.exact_distance(p + s[:, None] * (q - p)).min() for p, q in zip(a, b)])
+    out = np.array([ob.exact_distance(p + s[:, None] * (q - p)).min() for p, q in zip(a, b)])
     return out, np.linalg.norm(b - a, axis=1) / (n - 1)
 
 
