@@ -230,7 +230,7 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # a sharper soft maximum in the L1-of-L-infinity metric than the demo's k = 10, at whose
         # small per-entry differences a group's maximum is nearly its mean: 0.06 points lower
         # on the mazes over six paired runs (maze_c 1.39-1.41 against 1.47-1.52 % on three
-        # seeds); level within the seeds' spread in 3D, where k stays 10 (docs/RESULTS.md 3v)
+        # seeds); no better in 3D, where k stays 10 (docs/RESULTS.md 3v)
         cfg.model.sharpness = 30.0
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)
