@@ -1,7 +1,6 @@
 """Time-field network: metric properties, input gradients (tangent path vs autograd vs finite
 differences), point-cloud conditioning."""
 import math
-from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -423,5 +422,7 @@ def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():
     assert defaults_for_kind("maze", 2).model.sharpness == 30.0
     assert defaults_for_kind("indoor", 3).model.sharpness == defaults_for_kind("c3d", 3).model.sharpness == 10.0
     assert defaults_for_kind("arm", 7).model.sharpness == defaults_for_kind("generic", 2).model.sharpness == 10.0
-    old = {k: v for k, v in asdict(ModelConfig()).items() if k != "sharpness"}
-    assert ModelConfig(**old).sharpness == 10.0
+    from ntrl_core.checkpoint import load_checkpoint
+
+    model, meta = load_checkpoint("pretrained/maze_a/checkpoint.pt")  # trained before the field
+    assert "sharpness" not in meta["run_config"]["model"] and model.metric.k == 10.0

@@ -1,16 +1,15 @@
 """Path shortcutting against the exact geometry, with batched certified segment checks.
 
 ``segments_clear`` decides many segments at once: in closed form where the robot has an exact
-segment test (a point among boxes and occupancy images, Robot.segments_free), otherwise by sphere tracing (from both
-ends, one exact_clearance call per round for all of them), the same certificate validate_path
-uses, after a first call at a few probe points settles the plainly blocked and the plainly clear
-ones. ``shortcut_path`` then keeps a
-subset of the path's vertices (on short paths the shortest polyline through the vertex pairs
-that one batched check clears; on long ones, greedily, the farthest vertex each kept one sees),
-cuts the corners left with windowed passes (the shortest polyline through the clear pairs of
-points placed along the segments) and runs random passes between points inside segments. The
-result is never longer than the input and, when the input was valid, stays valid (every new
-segment passed the certified check).
+segment test (a point among boxes and occupancy images, Robot.segments_free), otherwise by sphere
+tracing (from both ends, one exact_clearance call per round for all of them), the same certificate
+validate_path uses, after a first call at a few probe points settles the plainly blocked and the
+plainly clear ones. ``shortcut_path`` then keeps a subset of the path's vertices (on short paths the
+shortest polyline through the vertex pairs that one batched check clears; on long ones, greedily,
+the farthest vertex each kept one sees), cuts the corners left with windowed passes (the shortest
+polyline through the clear pairs of points placed along the segments) and runs random passes between
+points inside segments. The result is never longer than the input and, when the input was valid,
+stays valid (every new segment passed the certified check).
 """
 from __future__ import annotations
 

@@ -76,8 +76,7 @@ class Obstacle(Protocol):
     #: answer small no-grad queries with exact_distance instead
     #: (optional) segments_free(a, b, margin) -> (N,) bool: whether each segment a -> b (N, dim)
     #: keeps more than margin from the obstacle, decided exactly (Boxes, OccupancyImage);
-    #: Scene.segments_free
-    #: needs it of every obstacle
+    #: Scene.segments_free needs it of every obstacle
 
     def distance(self, x: Tensor) -> Tensor:
         """Signed distance to the obstacle, negative inside. x: (B, dim) -> (B,). Differentiable in x."""

@@ -182,17 +182,17 @@ class OccupancyImage:
         """
         a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
         b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
-        out = ~(self.inside(a) | self.inside(b))
-        if self._obs_tree is None or not out.any():
-            return out
-        # points at half a pixel's spacing along them: one inside an obstacle blocks its
-        # segment at a pixel lookup's cost (most blocked segments of a maze cross a wall)
-        idx = np.nonzero(out)[0]
-        n = np.ceil(np.linalg.norm(b[idx] - a[idx], axis=1) / (0.5 * self.pixel.min())).astype(np.intp)
-        seg = np.repeat(idx, n)
+        # the ends, and points at half a pixel's spacing between them, in one pixel lookup: one
+        # inside an obstacle blocks its segment (most blocked segments of a maze cross a wall)
+        N = len(a)
+        n = np.ceil(np.linalg.norm(b - a, axis=1) / (0.5 * self.pixel.min())).astype(np.intp)
+        seg = np.repeat(np.arange(N), n)
         t = (np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n) + 0.5) / np.repeat(n, n)
-        hit = self.inside(a[seg] + t[:, None] * (b[seg] - a[seg]))
-        out[seg[hit]] = False
+        ins = self.inside(np.concatenate([a, b, a[seg] + t[:, None] * (b[seg] - a[seg])]))
+        out = ~(ins[:N] | ins[N : 2 * N])
+        out[seg[ins[2 * N :]]] = False
+        if self._obs_tree is None:
+            return out
         idx = np.nonzero(out)[0]
         if len(idx) == 0:
             return out
