@@ -154,6 +154,9 @@ class RunConfig:
         if not (lc.lambda_c >= 0 and (lc.lambda_c_end is None or lc.lambda_c_end >= 0)):
             raise ConfigError(f"loss.lambda_c and loss.lambda_c_end must be >= 0 (lambda_c_end may be null); got "
                               f"{lc.lambda_c!r}, {lc.lambda_c_end!r}")
+        if not (lc.w_eikonal >= 0 and (lc.w_eikonal_end is None or lc.w_eikonal_end >= 0)):
+            raise ConfigError(f"loss.w_eikonal and loss.w_eikonal_end must be >= 0 (w_eikonal_end may be null); "
+                              f"got {lc.w_eikonal!r}, {lc.w_eikonal_end!r}")
         if not (isinstance(lc.rollout_steps, int) and lc.rollout_steps >= 0 and 0 < lc.rollout_share <= 1
                 and (lc.rollout_step is None or lc.rollout_step > 0)
                 and (lc.rollout_huber is None or lc.rollout_huber > 0)):

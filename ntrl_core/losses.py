@@ -43,6 +43,10 @@ class LossConfig:
     normal: bool = True
     causality: bool = True
     w_eikonal: float = 1e-2
+    #: L_E's weight at the end of a training run: it goes from w_eikonal to this along the
+    #: learning rate's cosine (train.py), so that the early epochs keep the field free of
+    #: spurious minima and the late ones fit the anchors and TD targets. None: constant
+    w_eikonal_end: float | None = None
     w_td: float = 1e-3
     w_normal: float = 1e-3
     lambda_c: float = 0.5
@@ -184,12 +188,13 @@ def _penalty(r: Tensor, huber: float | None) -> Tensor:
 
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
-              input_grad: str = "tangent", per_pair: bool = False, lambda_c: float | Tensor | None = None
-              ) -> tuple[Tensor, dict[str, Tensor]]:
+              input_grad: str = "tangent", per_pair: bool = False, lambda_c: float | Tensor | None = None,
+              w_eikonal: float | Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
     per_pair: the logs also hold "per_pair", each pair's detached loss (B,).
     lambda_c: the causality weight's lambda now (a 0-d tensor, so that a compiled loss is not
-    recompiled as it changes); None: cfg.lambda_c.
+    recompiled as it changes); None: cfg.lambda_c. w_eikonal: L_E's weight now, likewise; None:
+    cfg.w_eikonal.
 
     lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path".
     input_grad: "tangent" (forward tangents) or "autograd" (double backward) for grad_q T."""
@@ -214,7 +219,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             es, eg = batch.ss * ngs, batch.sg * ngg
         le = (torch.sqrt(es + 1e-12) - 1) ** 2 + (torch.sqrt(eg + 1e-12) - 1) ** 2
         parts["eikonal"] = le
-        total = total + cfg.w_eikonal * le
+        total = total + (cfg.w_eikonal if w_eikonal is None else w_eikonal) * le
 
     if cfg.td:
         h = cfg.td_step

@@ -45,9 +45,10 @@ def param_groups(model: TimeField, weight_decay: float) -> list[dict]:
     return groups
 
 
-def lambda_c_at(frac: float, start: float, end: float | None) -> float:
-    """The causality weight's lambda at fraction ``frac`` of the run: start down (or up) to end
-    along the learning rate's cosine; end None: start throughout."""
+def scheduled_value(frac: float, start: float, end: float | None) -> float:
+    """A loss setting with an end value (the causality weight's lambda, L_E's weight) at fraction
+    ``frac`` of the run: start down (or up) to end along the learning rate's cosine; end None:
+    start throughout."""
     if end is None:
         return start
     return end + (start - end) * 0.5 * (1 + math.cos(math.pi * min(max(frac, 0.0), 1.0)))
@@ -204,9 +205,9 @@ def train(
     # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
     input_grad = tc.input_grad if tc.input_grad != "auto" else ("tangent" if tc.compile else "autograd")
 
-    def loss_fn(batch: Batch, lower, upper, ctx, sp, lam):
+    def loss_fn(batch: Batch, lower, upper, ctx, sp, lam, w_e):
         return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad, per_pair=tc.priority > 0,
-                         lambda_c=lam)
+                         lambda_c=lam, w_eikonal=w_e)
 
     step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
 
@@ -233,8 +234,10 @@ def train(
                 scale = cosine_scale(frac, tc.lr_final_ratio)
                 for group in opt.param_groups:
                     group["lr"] = tc.lr * scale
-            lam = lambda_c_at(frac, cfg.loss.lambda_c, cfg.loss.lambda_c_end)
+            lam = scheduled_value(frac, cfg.loss.lambda_c, cfg.loss.lambda_c_end)
             lam_t = torch.tensor(lam, device=device) if cfg.loss.lambda_c_end is not None else None
+            w_e = scheduled_value(frac, cfg.loss.w_eikonal, cfg.loss.w_eikonal_end)  # (the same cosine)
+            w_e_t = torch.tensor(w_e, device=device) if cfg.loss.w_eikonal_end is not None else None
             floors = ([speed_floor(frac, tc.wall_speed_start, sp.s_min, tc.wall_speed_until) for sp in speeds]
                       if tc.wall_speed_start is not None else [0.0] * len(speeds))
             total, terms = 0.0, {}
@@ -247,7 +250,7 @@ def train(
                     if fl > 0:
                         batch, sp = _floored(batch, fl), FlooredSpeed(sp, fl)
                     ctx = model.encode_cloud(cl) if cl is not None else None
-                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp, lam_t)
+                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp, lam_t, w_e_t)
                     if "per_pair" in s_parts:
                         draw.update(idx, s_parts.pop("per_pair"))
                     if rm is not None:
@@ -288,6 +291,7 @@ def train(
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    **({"lambda_c": round(lam, 6)} if cfg.loss.lambda_c_end is not None else {}),
+                   **({"w_eikonal": round(w_e, 8)} if cfg.loss.w_eikonal_end is not None else {}),
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
             out_of_time = tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s
             last = epoch == tc.epochs or out_of_time

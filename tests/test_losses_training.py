@@ -316,14 +316,14 @@ def test_the_causality_lambda_passed_in_replaces_the_configs():
 
 
 def test_causality_lambda_follows_the_cosine_to_its_end_value():
-    from ntrl_core.train import lambda_c_at
+    from ntrl_core.train import scheduled_value
 
-    assert lambda_c_at(0.3, 0.5, None) == 0.5
-    assert lambda_c_at(0.0, 0.5, 0.0) == pytest.approx(0.5)
-    assert lambda_c_at(0.5, 0.5, 0.0) == pytest.approx(0.25)
-    assert lambda_c_at(1.0, 0.5, 0.1) == pytest.approx(0.1)
-    assert lambda_c_at(2.0, 0.5, 0.1) == pytest.approx(0.1)  # past a time budget: stays at the end value
-    lams = [lambda_c_at(f, 0.5, 0.0) for f in np.linspace(0, 1, 9)]
+    assert scheduled_value(0.3, 0.5, None) == 0.5
+    assert scheduled_value(0.0, 0.5, 0.0) == pytest.approx(0.5)
+    assert scheduled_value(0.5, 0.5, 0.0) == pytest.approx(0.25)
+    assert scheduled_value(1.0, 0.5, 0.1) == pytest.approx(0.1)
+    assert scheduled_value(2.0, 0.5, 0.1) == pytest.approx(0.1)  # past a time budget: stays at the end value
+    lams = [scheduled_value(f, 0.5, 0.0) for f in np.linspace(0, 1, 9)]
     assert all(a > b for a, b in zip(lams, lams[1:]))
 
 
@@ -352,6 +352,45 @@ def test_training_with_a_causality_end_value_logs_and_uses_the_scheduled_lambda(
     lams = [r["lambda_c"] for r in records]
     assert lams[0] == pytest.approx(0.5) and lams[2] == pytest.approx(0.3) and lams[-1] == pytest.approx(0.1)
     assert [float(x) for x in used] == pytest.approx([lam for lam in lams for _ in range(2)], abs=2e-6)
+
+
+def test_the_eikonal_weight_passed_in_replaces_the_configs():
+    batch, far = _free_batch(), ScaledEuclid(2.0)  # |grad T| = 2: L_E is far from zero
+    for w in (0.0, 0.01, 0.5):
+        want, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False, w_eikonal=w), LO, HI)
+        got, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False, w_eikonal=0.01), LO, HI,
+                           w_eikonal=torch.tensor(w))
+        assert float(got) == pytest.approx(float(want), rel=1e-6)
+    heavy, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False), LO, HI, w_eikonal=torch.tensor(0.5))
+    light, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False), LO, HI, w_eikonal=torch.tensor(0.01))
+    assert float(heavy) > 10 * float(light) > 0
+
+
+def test_training_with_an_eikonal_end_value_logs_and_uses_the_scheduled_weight(tmp_path, monkeypatch):
+    import ntrl_core.train as train_mod
+
+    used = []
+    real = train_mod.ntrl_loss
+
+    def spy(*a, w_eikonal=None, **k):
+        used.append(w_eikonal)
+        return real(*a, w_eikonal=w_eikonal, **k)
+
+    monkeypatch.setattr(train_mod, "ntrl_loss", spy)
+    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
+    speed = SpeedField(robot, SpeedConfig(), "generic")
+    samples = make_samples(robot, speed, SampleConfig(n_pairs=1000, cache_dir=str(tmp_path)))
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 128, 2
+    _, records = train(robot, samples, cfg, progress=False, speed=speed)
+    assert used == [None] * 10 and "w_eikonal" not in records[0]  # constant: the config's own weight
+    used.clear()
+    cfg.loss.w_eikonal, cfg.loss.w_eikonal_end = 0.02, 0.0
+    _, records = train(robot, samples, cfg, progress=False, speed=speed)
+    ws = [r["w_eikonal"] for r in records]
+    assert ws[0] == pytest.approx(0.02) and ws[2] == pytest.approx(0.01) and ws[-1] == pytest.approx(0.0, abs=1e-9)
+    assert [float(x) for x in used] == pytest.approx([w for w in ws for _ in range(2)], abs=1e-8)
 
 
 def test_tiny_training_run_learns_free_space_to_stated_error(tmp_path):
@@ -520,7 +559,9 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("train: {rollback_max_repeats: -1}", "rollback_max_repeats"),
                                          ("train: {eval_goals: 0}", "eval_goals"),
                                          ("loss: {lambda_c_end: -0.1}", "lambda_c"),
-                                         ("loss: {lambda_c: -1}", "lambda_c")])
+                                         ("loss: {lambda_c: -1}", "lambda_c"),
+                                         ("loss: {w_eikonal_end: -0.01}", "w_eikonal"),
+                                         ("loss: {w_eikonal: -1}", "w_eikonal")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
