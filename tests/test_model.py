@@ -312,6 +312,15 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
         opt.step()
         m.eval()
         assert cost._np.stale(m)  # and set_goals at the top of the loop makes a new copy
+    # a replaced parameter, a reloaded state and another model are noticed too
+    nf = NumpyField.of(m)
+    m.trunk.alpha_logit = torch.nn.Parameter(m.trunk.alpha_logit.detach().clone())
+    assert nf.stale(m)
+    nf = NumpyField.of(m)
+    m.load_state_dict(TimeField(2, ModelConfig(**SMALL)).state_dict())
+    assert nf.stale(m)
+    nf = NumpyField.of(m)
+    assert not nf.stale(m) and nf.stale(TimeField(2, ModelConfig(**SMALL)))
 
 
 def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch):

@@ -316,6 +316,25 @@ def test_many_boxes_across_chunks_match_brute_force():
     np.testing.assert_array_equal(a.exact_distance(x2), want2)  # the identity frame adds no rounding
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("rotated", [False, True])
+def test_a_few_points_take_their_own_path_with_the_same_distances(dim, rotated):
+    """Up to _SMALL_POINTS points go through one (n, dim, M) array instead of the per-axis loop."""
+    from ntrl_core.scene import boxes as boxes_mod
+
+    rng = np.random.default_rng(11)
+    b = _random_boxes(rng, 12, dim, rotated, (-1, 1), (0.05, 0.6))
+    x = rng.uniform(-1.5, 1.5, (boxes_mod._SMALL_POINTS + 1, dim))
+    x[0] = b.center[0]  # deep inside a box: the negative branch
+    want = np.min([_box_brute(x, b.center[m], b.size[m], b.rotation[m]) for m in range(12)], axis=0)
+    loop = b._all_boxes(x)  # one point over the limit: the loop
+    for n in (1, 2, 7, boxes_mod._SMALL_POINTS):
+        got = b._all_boxes(x[:n])
+        np.testing.assert_allclose(got, want[:n], atol=1e-12)
+        np.testing.assert_allclose(got, loop[:n], rtol=0, atol=1e-15)
+    assert want[0] < 0
+
+
 def _random_boxes(rng, m, dim, rotated, centres, sizes):
     """m boxes with centres and edge lengths uniform in the given ranges, axis-aligned or in
     random orientations."""

@@ -40,10 +40,12 @@ def _blas() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def _weights_version(model: nn.Module) -> int:
-    """Changes whenever a parameter or buffer is updated in place (optimiser steps,
-    load_state_dict) or replaced."""
-    return hash(tuple((id(t), t._version) for t in (*model.parameters(), *model.buffers())))
+def _weights_version(modules: list[nn.Module]) -> int:
+    """Changes whenever a parameter or buffer of these modules is updated in place (optimiser
+    steps, load_state_dict) or replaced. modules: the model's, listed once (walking the module
+    tree on every plan cost 0.09 ms, its tensors' versions 0.005)."""
+    return hash(tuple((id(t), t._version) for m in modules for d in (m._parameters, m._buffers)
+                      for t in d.values() if t is not None))
 
 
 #: products with more inputs than this are summed over blocks of this many inputs, for batches of
@@ -88,7 +90,8 @@ class NumpyField:
 
     def __init__(self, model: TimeField) -> None:
         tr = model.trunk
-        self.version = _weights_version(model)
+        self._modules = list(model.modules())
+        self.version = _weights_version(self._modules)
         self.dof = model.dof
         self.B = model.fourier.B.detach().cpu().float().numpy().copy()  # (dof, n_freq)
         self.grid = None if model.grid is None else _Grid(model.grid)
@@ -117,7 +120,8 @@ class NumpyField:
         return cls(model)
 
     def stale(self, model: TimeField) -> bool:
-        return _weights_version(model) != self.version
+        """The copy no longer matches model: another model, or its weights changed since."""
+        return model is not self._modules[0] or _weights_version(self._modules) != self.version
 
     @contextmanager
     def one_blas_thread(self) -> Iterator[None]:

@@ -17,6 +17,9 @@ _GRID_MIN_PAIRS = 3000
 _GRID_MIN_BOXES = 8
 #: cells of the candidate grid along the longest axis of the boxes' extent
 _GRID_CELLS = 24
+#: exact_distance of at most this many points takes one (points, dim, boxes) array: 0.5-0.8x the
+#: time of the per-axis loop for 1-36 points among 10-37 boxes, level at 64 (docs/RESULTS.md 2q)
+_SMALL_POINTS = 48
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -200,6 +203,8 @@ class Boxes:
 
     def _all_boxes(self, x: np.ndarray) -> np.ndarray:
         """exact_distance against every box. x: (N, dim) float64 -> (N,)."""
+        if len(x) <= _SMALL_POINTS:
+            return self._few_points(x)
         out = np.empty(len(x))
         axes, off, half = self._axis_frames()
         # one contiguous (n, M) array per box axis, not an (n, M, dim) one: its last-axis slices
@@ -224,6 +229,30 @@ class Boxes:
             sq += np.minimum(top, 0, out=top)
             out[i : i + step] = sq.min(-1)
         return out
+
+    def _few_points(self, x: np.ndarray) -> np.ndarray:
+        """_all_boxes for a few points: one (n, dim, M) array of box-frame coordinates, since at
+        a few points the per-axis loop's fixed cost of ~30 numpy calls is most of its time."""
+        f = self._cache.get("few")
+        if f is None:  # (dim, dim M) axes, (dim, M) offsets and half sizes
+            axes, off, half = self._axis_frames()
+            f = self._cache["few"] = (np.ascontiguousarray(np.concatenate(axes, axis=1)), np.stack(off),
+                                      np.stack(half), np.ascontiguousarray(self.center.T))
+        ax, off, half, ct = f
+        if self.rotated:
+            q = (x @ ax).reshape(len(x), self.dim, len(self))
+            q -= off
+        else:
+            q = x[:, :, None] - ct
+        np.abs(q, out=q)
+        q -= half
+        top = q.max(axis=1)  # (n, M)
+        np.maximum(q, 0, out=q)
+        q *= q
+        d = q.sum(axis=1)
+        np.sqrt(d, out=d)
+        d += np.minimum(top, 0, out=top)
+        return d.min(axis=1)
 
     def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
         """Whether each segment a -> b stays farther than margin from every box, decided exactly
