@@ -42,10 +42,12 @@ class MPPIConfig:
 
     K=32 instead of 50: as many successes on 300 unseen problems per scene (c3d_0, c3d_1, c3d_3,
     c3d_4, two indoor plans), 10-20 % less time. A zero initial mean instead of -grad T: as many
-    successes on c3d_0 and c3d_4, one model call less per problem (docs/RESULTS.md 2c).
+    successes on c3d_0 and c3d_4, one model call less per problem (docs/RESULTS.md 2c). K=24
+    instead of 32 since horizon 1 (2l): every problem solved on indoor_0, indoor_1, c3d_0, c3d_4
+    and maze_a, 0.91-0.97x the median time, paths within 0.1 % (maze_a +0.9 %), 2q.
     """
 
-    samples: int = 32  # K
+    samples: int = 24  # K
     #: 1 instead of the demo's 5: each rollout is one certified step scored by T beyond it (the
     #: cost-to-go is the terminal value). Against horizon 3, once a refused step takes a covered
     #: rollout step (rollout_fallback), 0.86-0.88x the median time indoors, 0.77x on maze_a,
