@@ -327,15 +327,22 @@ def test_causality_lambda_follows_the_cosine_to_its_end_value():
     assert all(a > b for a, b in zip(lams, lams[1:]))
 
 
-def test_training_with_a_causality_end_value_logs_and_uses_the_scheduled_lambda(tmp_path, monkeypatch):
+@pytest.mark.parametrize("name,schedule,want,tol", [
+    ("lambda_c", {"lambda_c_end": 0.1}, (0.5, 0.3, 0.1), 2e-6),
+    ("w_eikonal", {"w_eikonal": 0.02, "w_eikonal_end": 0.0}, (0.02, 0.01, 0.0), 1e-8),
+])
+def test_training_with_an_end_value_logs_and_uses_the_scheduled_setting(tmp_path, monkeypatch, name, schedule,
+                                                                         want, tol):
+    """loss.lambda_c_end and loss.w_eikonal_end: the setting follows the cosine, is logged per
+    epoch and reaches ntrl_loss; without an end value ntrl_loss gets None (the config's own)."""
     import ntrl_core.train as train_mod
 
     used = []
     real = train_mod.ntrl_loss
 
-    def spy(*a, lambda_c=None, **k):
-        used.append(lambda_c)
-        return real(*a, lambda_c=lambda_c, **k)
+    def spy(*a, **k):
+        used.append(k.get(name))
+        return real(*a, **k)
 
     monkeypatch.setattr(train_mod, "ntrl_loss", spy)
     robot = PointRobot(Scene(2, [0, 0], [1, 1]))
@@ -345,13 +352,14 @@ def test_training_with_a_causality_end_value_logs_and_uses_the_scheduled_lambda(
     cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
     cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 128, 2
     _, records = train(robot, samples, cfg, progress=False, speed=speed)
-    assert used == [None] * 10 and "lambda_c" not in records[0]  # constant: the config's own lambda
+    assert used == [None] * 10 and name not in records[0]  # constant: the config's own value
     used.clear()
-    cfg.loss.lambda_c_end = 0.1
+    for k, v in schedule.items():
+        setattr(cfg.loss, k, v)
     _, records = train(robot, samples, cfg, progress=False, speed=speed)
-    lams = [r["lambda_c"] for r in records]
-    assert lams[0] == pytest.approx(0.5) and lams[2] == pytest.approx(0.3) and lams[-1] == pytest.approx(0.1)
-    assert [float(x) for x in used] == pytest.approx([lam for lam in lams for _ in range(2)], abs=2e-6)
+    vals = [r[name] for r in records]
+    assert [vals[0], vals[2], vals[-1]] == pytest.approx(list(want), abs=1e-9)
+    assert [float(x) for x in used] == pytest.approx([v for v in vals for _ in range(2)], abs=tol)
 
 
 def test_the_eikonal_weight_passed_in_replaces_the_configs():
@@ -364,33 +372,6 @@ def test_the_eikonal_weight_passed_in_replaces_the_configs():
     heavy, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False), LO, HI, w_eikonal=torch.tensor(0.5))
     light, _ = ntrl_loss(far, batch, LossConfig(td=False, normal=False), LO, HI, w_eikonal=torch.tensor(0.01))
     assert float(heavy) > 10 * float(light) > 0
-
-
-def test_training_with_an_eikonal_end_value_logs_and_uses_the_scheduled_weight(tmp_path, monkeypatch):
-    import ntrl_core.train as train_mod
-
-    used = []
-    real = train_mod.ntrl_loss
-
-    def spy(*a, w_eikonal=None, **k):
-        used.append(w_eikonal)
-        return real(*a, w_eikonal=w_eikonal, **k)
-
-    monkeypatch.setattr(train_mod, "ntrl_loss", spy)
-    robot = PointRobot(Scene(2, [0, 0], [1, 1]))
-    speed = SpeedField(robot, SpeedConfig(), "generic")
-    samples = make_samples(robot, speed, SampleConfig(n_pairs=1000, cache_dir=str(tmp_path)))
-    cfg = RunConfig()
-    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
-    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 128, 2
-    _, records = train(robot, samples, cfg, progress=False, speed=speed)
-    assert used == [None] * 10 and "w_eikonal" not in records[0]  # constant: the config's own weight
-    used.clear()
-    cfg.loss.w_eikonal, cfg.loss.w_eikonal_end = 0.02, 0.0
-    _, records = train(robot, samples, cfg, progress=False, speed=speed)
-    ws = [r["w_eikonal"] for r in records]
-    assert ws[0] == pytest.approx(0.02) and ws[2] == pytest.approx(0.01) and ws[-1] == pytest.approx(0.0, abs=1e-9)
-    assert [float(x) for x in used] == pytest.approx([w for w in ws for _ in range(2)], abs=1e-8)
 
 
 def test_tiny_training_run_learns_free_space_to_stated_error(tmp_path):

@@ -43,8 +43,9 @@ class MPPIConfig:
     K=32 instead of 50: as many successes on 300 unseen problems per scene (c3d_0, c3d_1, c3d_3,
     c3d_4, two indoor plans), 10-20 % less time. A zero initial mean instead of -grad T: as many
     successes on c3d_0 and c3d_4, one model call less per problem (docs/RESULTS.md 2c). K=24
-    instead of 32 since horizon 1 (2l): every problem solved on indoor_0, indoor_1, c3d_0, c3d_4
-    and maze_a, 0.91-0.97x the median time, paths within 0.1 % (maze_a +0.9 %), 2q.
+    instead of 32: every problem solved on indoor_0, indoor_1, c3d_0, c3d_4 and maze_a,
+    0.91-0.97x the median time, paths within 0.1 % (maze_a +0.9 %) (2q; level on another
+    machine in 2n).
     """
 
     samples: int = 24  # K
