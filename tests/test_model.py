@@ -266,6 +266,12 @@ def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
         np.testing.assert_allclose(nf_tf, tf.numpy(), rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(nf.time_from_embeddings(x.numpy(), g.numpy(), f.numpy(), fg.numpy()),
                                    m.time_from_embeddings(x, g, f, fg).numpy(), rtol=1e-5, atol=1e-6)
+        # k configurations per goal, the goals broadcast: one each, and all n to the first goal
+        np.testing.assert_allclose(nf.time_to_goals(x.numpy(), g.numpy(), f.numpy(), fg.numpy(), 1),
+                                   m.time_from_embeddings(x, g, f, fg).numpy(), rtol=1e-5, atol=1e-6)
+        g1, fg1 = g[:1].expand(n, dof), fg[:1].expand(n, -1)
+        np.testing.assert_allclose(nf.time_to_goals(x.numpy(), g[:1].numpy(), f.numpy(), fg[:1].numpy(), n),
+                                   m.time_from_embeddings(x, g1, f, fg1).numpy(), rtol=1e-5, atol=1e-6)
         for floor in (0.0, 1.0, 50.0):  # 50: the straight-line floor is active everywhere
             t, gr = field_time_and_grad(m, None, floor, x, g, fg)
             nt, ngr = nf.time_and_grad(x.numpy(), g.numpy(), fg.numpy(), floor)
@@ -293,6 +299,7 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     cost.time_and_grad(torch.zeros(40, 2))  # above it: torch
     cost.time(torch.zeros(40, 1, 2))  # 40 rollout points <= 2 x 32: the copy
     cost.time(torch.zeros(40, 2, 2))  # 80: torch
+    assert cost.time_np(np.zeros((40, 2, 2))) is None  # and not time_np, which says so
     assert calls == [32, "grad", 40]
     gen = torch.Generator().manual_seed(1)
     g, x = torch.rand(3, 2, generator=gen) - 0.5, torch.rand(3, 2, generator=gen) - 0.5
@@ -304,6 +311,8 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
         for a, b in zip(cost.time_and_grad(x), numpy_off.time_and_grad(x)):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(cost.time(xs), numpy_off.time(xs), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(cost.time_np(xs.double().numpy()), numpy_off.time(xs).numpy(), rtol=1e-5, atol=1e-5)
+        assert numpy_off.time_np(xs.numpy()) is None
         assert not cost._np.stale(m)
         m.train()
         loss = m(x, g).sum()  # a training step changes the weights in place

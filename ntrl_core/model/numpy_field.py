@@ -204,6 +204,22 @@ class NumpyField:
             t = t + np.sqrt(np.square(qs - qg).sum(-1) + 1e-12)
         return t
 
+    def time_to_goals(self, qs: np.ndarray, goals: np.ndarray, fs: np.ndarray, fg: np.ndarray, k: int) -> np.ndarray:
+        """time_from_embeddings for k configurations per goal, without repeating the goals:
+        qs (P k, dof), fs (P k, latent) in goal order; goals (P, dof), fg (P, latent) -> (P k,)."""
+        p = len(goals)
+        diff = (fs.reshape(p, k, -1) - fg[:, None]).reshape(p * k, -1)
+        if self.metric == "l1linf":
+            kd = self.k * np.sqrt(_group_major(diff, self.groups, self.group_size) ** 2 + self.eps)
+            top = kd.max(0)
+            lse = top + np.log(np.exp(kd - top).sum(0))  # (n, groups)
+            t = self.c * ((lse - math.log(self.group_size)) / self.k).sum(-1)
+        else:
+            t = self.c * np.sqrt(np.square(diff).sum(-1) + self.eps)
+        if self.prior:
+            t = t + np.sqrt(np.square(qs.reshape(p, k, -1) - goals[:, None]).sum(-1) + 1e-12).reshape(-1)
+        return t
+
     def time_and_grad(self, x: np.ndarray, goals: np.ndarray, fg: np.ndarray, floor: float
                       ) -> tuple[np.ndarray, np.ndarray]:
         """The planners' cost max(T, floor |x - goal|) and its gradient in x, as the torch

@@ -277,6 +277,20 @@ class FieldCostToGo:
             t = torch.maximum(t, self.floor * (x.float() - g).norm(dim=-1))
         return t
 
+    def time_np(self, x: np.ndarray) -> np.ndarray | None:
+        """time() for a planner whose step computes in numpy: x (P, K, dof) -> (P, K) float32,
+        or None where the numpy copy does not take the call (then use time()). Skips the
+        tensor round trip and the goals' repeat per rollout (MPPI's rollout ends)."""
+        p, k, d = x.shape
+        if self._np is None or p * k > self.numpy_time_factor * self.numpy_max or self.goals.device.type != "cpu":
+            return None
+        xn = x.reshape(p * k, d).astype(np.float32)
+        goals = self.goals.numpy()
+        t = self._np.time_to_goals(xn, goals, self._np.embed(xn), self.fg.numpy(), k)
+        if self.floor > 0:
+            t = np.maximum(t, self.floor * np.linalg.norm(x - goals[:, None], axis=-1).reshape(-1))
+        return t.reshape(p, k)
+
     def time_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         m = self.model
         x = x.float()

@@ -2,8 +2,9 @@
 
 Planners see only this protocol. ``FieldCostToGo`` (in model/) wraps a trained time field and
 caches the goals' embeddings; ``EuclideanCostToGo`` is the free-space field, for tests.
-Optional methods the planners use where a cost has them: ``keep_goals(keep)``, ``subset(rows)``
-and ``hold()`` (a context manager held for a whole plan, e.g. for thread settings).
+Optional methods the planners use where a cost has them: ``keep_goals(keep)``, ``subset(rows)``,
+``hold()`` (a context manager held for a whole plan, e.g. for thread settings) and
+``time_np(x)`` (time() on numpy arrays, or None where it does not take the call).
 """
 from __future__ import annotations
 

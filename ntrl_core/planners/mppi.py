@@ -161,7 +161,11 @@ class MPPIPlanner:
         X = xn[:, None, None, :] + U.cumsum(axis=2)  # (A, K, H, dof)
         at = [0, H - 1] if cfg.w_last and H > 1 else [0]  # (w_last 0: the last states cost nothing)
         ends = X[:, :, at].reshape(A, len(at) * K, dof)
-        T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype))).reshape(A, K, len(at))
+        time_np = getattr(self.cost, "time_np", None)  # the cost in numpy, where it has one
+        T = None if time_np is None else time_np(ends)
+        if T is None:
+            T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype)))
+        T = T.reshape(A, K, len(at))
         if not np.isfinite(T).all():  # (np.nan_to_num itself costs 0.03-0.04 ms)
             T = np.nan_to_num(T, nan=1e6, posinf=1e6)
         cost = cfg.w_first * T[..., 0] + cfg.w_last * T[..., -1]
