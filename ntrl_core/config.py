@@ -235,6 +235,11 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # on the mazes over six paired runs (maze_c 1.39-1.41 against 1.47-1.52 % on three
         # seeds); no better in 3D, where k stays 10 (docs/RESULTS.md 3v)
         cfg.model.sharpness = 30.0
+        # L_N at a fifth of the demo's weight: at or below the full weight in seven of eight
+        # paired runs over the three mazes and three seeds, 0.02 points lower on average (maze_b
+        # 0.07); the term's pull across narrow corridors costs more than it aligns there
+        # (docs/RESULTS.md 3x). 3D kinds keep 1e-3 (not measured)
+        cfg.loss.w_normal = 2e-4
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)
         cfg.samples.n_pairs = 1_000_000

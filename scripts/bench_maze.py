@@ -46,8 +46,10 @@ VARIANTS: dict[str, dict] = {
     "NTF": {"model": {"kind": "ntf"}, "loss": OFF},
     "P-NTF": {"model": {"kind": "ntf"}, "loss": {**OFF, "viscosity": 1e-3}},
     # not in the paper: ours with the arms' smaller L_N weight (narrow corridors, where the
-    # normal points across the corridor and the optimal direction runs along it)
+    # normal points across the corridor and the optimal direction runs along it); the mazes'
+    # default since docs/RESULTS.md 3x, where "ours w_N=1e-3" is the demo's weight instead
     "ours w_N/5": {"loss": {"w_normal": 2e-4}},
+    "ours w_N=1e-3": {"loss": {"w_normal": 1e-3}},
     # not in the paper: ours with T = |q_s - q_g| + D (learns open 3D space faster, RESULTS 3b)
     "ours +prior": {"model": {"euclidean_prior": True}},
     # not in the paper: ours with a TD step 2.5x the paper's (information travels further per step)

@@ -293,6 +293,15 @@ def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal()
     assert float(logs["normal"]) > 1.0
 
 
+def test_mazes_weigh_the_normal_term_at_a_fifth_and_a_config_can_restore_it():
+    from ntrl_core.config import defaults_for_kind
+
+    assert defaults_for_kind("maze", 2).loss.w_normal == 2e-4
+    assert defaults_for_kind("indoor", 3).loss.w_normal == defaults_for_kind("c3d", 3).loss.w_normal == 1e-3
+    restored = RunConfig.from_dict({"loss": {"w_normal": 1e-3}}, base=defaults_for_kind("maze", 2))
+    assert restored.loss.w_normal == 1e-3 and restored.model.sharpness == 30.0  # the rest stays
+
+
 def test_causality_weight_downweights_long_pairs():
     cfg = LossConfig(td=False, normal=False)
     far = ScaledEuclid(2.0)
