@@ -278,7 +278,7 @@ class FieldCostToGo:
         return t
 
     def time_np(self, x: np.ndarray) -> np.ndarray | None:
-        """time() for a planner whose step computes in numpy: x (P, K, dof) -> (P, K) float32,
+        """time() for a planner whose step computes in numpy: x (P, K, dof) -> (P, K),
         or None where the numpy copy does not take the call (then use time()). Skips the
         tensor round trip and the goals' repeat per rollout (MPPI's rollout ends)."""
         p, k, d = x.shape
