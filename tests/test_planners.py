@@ -784,6 +784,44 @@ def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -
     np.testing.assert_allclose(clearance_np(TorchOnly(scene), x[:10]), want[:10], atol=1e-6)
 
 
+@pytest.mark.parametrize("m,dof", [(19, 2), (19, 3), (11, 3), (7, 6)])
+def test_spread_directions_are_unit_far_apart_and_turned_rigidly(m, dof) -> None:
+    """MPPI's spread directions: unit vectors, in 2D evenly spaced on the circle, elsewhere far
+    further apart than random ones (the smallest angle between two); the bank turns the whole
+    set by rotations, which keep every angle; and the rotations are not all alike."""
+    from ntrl_core.planners.mppi import spread_bank, spread_directions
+
+    def least_angle(x):
+        c = x @ x.T
+        np.fill_diagonal(c, -1.0)
+        return np.degrees(np.arccos(np.clip(c.max(), -1, 1)))
+
+    x = spread_directions(m, dof)
+    assert x.shape == (m, dof) and not x.flags.writeable
+    np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=1e-12)
+    if dof == 2:
+        assert least_angle(x) == pytest.approx(360.0 / m)
+    else:
+        rng = np.random.default_rng(0)
+        rand = [least_angle(v / np.linalg.norm(v, axis=1, keepdims=True)) for v in rng.standard_normal((50, m, dof))]
+        assert least_angle(x) > 1.5 * np.median(rand)
+    bank = spread_bank(m, dof)
+    assert bank.shape[1:] == (m, dof) and len(bank) >= 64
+    for turned in bank[:10]:
+        np.testing.assert_allclose(turned @ turned.T, x @ x.T, atol=1e-12)  # the same angles
+    assert np.abs(bank[0] - bank[1]).max() > 0.1
+
+
+@pytest.mark.parametrize("spread", [True, False])
+def test_mppi_plans_around_a_disc_with_spread_or_gaussian_rollouts(spread) -> None:
+    rob = disc_robot()
+    pl = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(spread=spread, march=no_join(MarchConfig())))
+    for s, g in [([-0.3, 0.01], [0.3, 0.0]), ([0.0, -0.35], [0.02, 0.35])]:
+        r = pl.plan(np.array(s), np.array(g), time_limit=10.0)
+        assert_valid(rob, r, s, g)
+        assert r.info["iterations"] > 3  # it marched, around the disc
+
+
 def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
     """MPPI's step certificate (one clearance call for the long steps, the end balls and the
     samples): whatever action comes in, the applied step keeps the margin along its whole length

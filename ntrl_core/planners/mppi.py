@@ -13,6 +13,7 @@ is shortcut and validated.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,10 +46,12 @@ class MPPIConfig:
     successes on c3d_0 and c3d_4, one model call less per problem (docs/RESULTS.md 2c). K=24
     instead of 32: every problem solved on indoor_0, indoor_1, c3d_0, c3d_4 and maze_a,
     0.91-0.97x the median time, paths within 0.1 % (maze_a +0.9 %) (2q; level on another
-    machine in 2n).
+    machine in 2n). K=20 spread directions (``spread``) instead of 24 Gaussian draws: 0.89-0.99x
+    the median time on indoor_0, indoor_1, c3d_0, c3d_4 and maze_a, every problem solved, paths
+    within 0.2 % (2r).
     """
 
-    samples: int = 24  # K
+    samples: int = 20  # K
     #: 1 instead of the demo's 5: each rollout is one certified step scored by T beyond it (the
     #: cost-to-go is the terminal value). Against horizon 3, once a refused step takes a covered
     #: rollout step (rollout_fallback), 0.86-0.88x the median time indoors, 0.77x on maze_a,
@@ -77,6 +80,15 @@ class MPPIConfig:
     rollout_fallback: bool = True
     #: sampling noise as a fraction of the step bound (demo: sigma = step = 0.015)
     noise: float = 1.0
+    #: draw the rollouts' actions as mean + noise * step bound * spread_radius * u, u from a set
+    #: of K - 1 directions spread evenly over the sphere and turned by a random rotation per
+    #: problem and step, instead of Gaussian draws (the spread: spread_directions). The best of
+    #: evenly spread directions lies nearer the best direction than the best of as many random
+    #: ones, and a radius over 1 puts most candidates at the full step bound: 20 such rollouts
+    #: took 0.92 / 0.97x the median time of 24 Gaussian ones on indoor_0 / indoor_1 and 0.89x
+    #: in maze_a, with fewer iterations and paths as long (docs/RESULTS.md 2r)
+    spread: bool = True
+    spread_radius: float = 2.5
     #: cost = w_first T(x_1) + w_last T(x_H) (+ barrier); softmax(-cost / temperature).
     #: w_last 0 instead of the demo's 1: beside w_first 10 the last states' values changed
     #: nothing but the time (as many iterations; half the field values: 8-20 % faster, paths
@@ -108,6 +120,8 @@ class MPPIPlanner:
         self.cfg = cfg or MPPIConfig()
         #: the rollouts' noise (host side, as the step's arithmetic)
         self.rng = np.random.default_rng(self.cfg.seed)
+        if self.cfg.spread and self.cfg.samples > 1:
+            spread_bank(self.cfg.samples - 1, robot.dof)  # once, here rather than in a first plan
         self._bounds = (np.asarray(robot.lower, dtype=np.float64), np.asarray(robot.upper, dtype=np.float64))
 
     def plan(self, start: np.ndarray, goal: np.ndarray, time_limit: float | None = None) -> PlanResult:
@@ -153,8 +167,14 @@ class MPPIPlanner:
         to_goal = np.linalg.norm(gn - xn, axis=-1)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)  # (A,)
         rr = r[:, None, None, None]
-        eps = self.rng.standard_normal((A, K, H, dof))
-        eps[:, 0] = 0.0  # keep the current mean as one candidate
+        if cfg.spread and K > 1:
+            bank = spread_bank(K - 1, dof)  # (rotations, K - 1, dof)
+            eps = np.zeros((A, K, H, dof))
+            turn = self.rng.integers(0, len(bank), (A, H))
+            eps[:, 1:] = cfg.spread_radius * np.moveaxis(bank[turn], 2, 1)  # (A, K - 1, H, dof)
+        else:
+            eps = self.rng.standard_normal((A, K, H, dof))
+            eps[:, 0] = 0.0  # keep the current mean as one candidate
         U = mean[:, None] + cfg.noise * rr * eps
         n = np.linalg.norm(U, axis=-1, keepdims=True)
         U *= np.minimum(rr / np.maximum(n, 1e-12), 1.0)
@@ -229,3 +249,44 @@ class MPPIPlanner:
             has = np.isfinite(cb[np.arange(len(bad)), k])
             out[bad[has]] = x[bad[has]] + U1[has, k[has]]
         return out
+
+
+@functools.cache
+def spread_directions(m: int, dof: int, rounds: int = 400) -> np.ndarray:
+    """m unit vectors spread evenly over the sphere in R^dof -> (m, dof), read-only: in 2D evenly
+    spaced on the circle; beyond, a seeded start moved apart along the sphere by the gradient of
+    the Riesz energy sum |x_i - x_j|^-(dof - 1) (15 in 3D: 49 degrees apart at least, where 15
+    random ones came within 10). Computed once per (m, dof), in tens of milliseconds."""
+    if dof == 2:
+        a = 2 * np.pi * np.arange(m) / m
+        x = np.stack([np.cos(a), np.sin(a)], axis=1)
+        x.flags.writeable = False
+        return x
+    x = np.random.default_rng(0).standard_normal((m, dof))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    if m == 1 or dof < 2:
+        x.flags.writeable = False
+        return x
+    s = dof - 1
+    for i in range(rounds):
+        d = x[:, None] - x[None]  # (m, m, dof)
+        r2 = (d * d).sum(-1) + np.eye(m)
+        force = (d / r2[..., None] ** ((s + 2) / 2)).sum(1)
+        force -= (force * x).sum(1, keepdims=True) * x  # along the sphere
+        step = 0.5 / (1 + i) ** 0.5 / np.abs(force).max() / m  # a fraction of the spacing
+        x += step * force
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+    x.flags.writeable = False
+    return x
+
+
+@functools.cache
+def spread_bank(m: int, dof: int, rotations: int = 256) -> np.ndarray:
+    """spread_directions(m, dof) under ``rotations`` seeded random rotations -> (rotations, m,
+    dof), read-only: a step picks one per problem (one integer draw, no rotation to build)."""
+    g = np.random.default_rng(1).standard_normal((rotations, dof, dof))
+    q, r = np.linalg.qr(g)
+    q *= np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]  # uniform over the orthogonal group
+    out = np.einsum("md,bde->bme", spread_directions(m, dof), q)
+    out.flags.writeable = False
+    return out
