@@ -282,11 +282,13 @@ def spread_directions(m: int, dof: int, rounds: int = 400) -> np.ndarray:
 
 @functools.cache
 def spread_bank(m: int, dof: int, rotations: int = 256) -> np.ndarray:
-    """spread_directions(m, dof) under ``rotations`` seeded random rotations -> (rotations, m,
-    dof), read-only: a step picks one per problem (one integer draw, no rotation to build)."""
+    """spread_directions(m, dof) under ``rotations`` seeded random orthogonal maps (rotations
+    and reflections, uniform over the orthogonal group: every map keeps the set's angles) ->
+    (rotations, m, dof), read-only: a step picks one per problem (one integer draw, no matrix
+    to build)."""
     g = np.random.default_rng(1).standard_normal((rotations, dof, dof))
     q, r = np.linalg.qr(g)
-    q *= np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]  # uniform over the orthogonal group
+    q *= np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]  # (the sign fix makes it uniform)
     out = np.einsum("md,bde->bme", spread_directions(m, dof), q)
     out.flags.writeable = False
     return out
