@@ -51,8 +51,6 @@ class Robot(Protocol):
     # clearance on small batches, so the planners' segment certificates call it directly.
     # Optional: ``exact_segments: bool`` (default False) and ``segments_free(a, b,
     # min_clearance) -> (N,) bool``: whole segments decided exactly, without sphere tracing.
-    # Optional: ``exact_segment_clearance: bool`` (default False) and ``segments_clearance(a, b)
-    # -> (N,)``: each segment's least clearance, exactly (validate_path's certificate then).
 
 
 def lipschitz_bound(robot: Robot) -> float:
@@ -110,17 +108,6 @@ class PointRobot:
         """Whether each segment a -> b (N, dof) keeps exact_clearance above min_clearance all
         along, decided exactly where exact_segments holds -> (N,) bool."""
         return self.scene.segments_free(a, b, min_clearance + self.radius / self.scene.scale)
-
-    @property
-    def exact_segment_clearance(self) -> bool:
-        """segments_clearance gives the exact least clearance of segments (every obstacle kind
-        of the scene has an exact segment distance: boxes)."""
-        return self.scene.exact_segment_clearance
-
-    def segments_clearance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The least exact_clearance along each segment a -> b (N, dof) -> (N,), exact where
-        exact_segment_clearance holds; <= 0 where the segment meets an obstacle."""
-        return self.scene.segments_clearance(a, b) - self.radius / self.scene.scale
 
     def with_obstacles(self, points: np.ndarray, radius: float | None = None) -> PointRobot:
         """The same robot in its scene plus obstacle points (N, dof), scene units, each a ball of

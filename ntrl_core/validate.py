@@ -4,8 +4,7 @@ A path counts only if every point of every segment is collision free. With a rob
 clearance is L-Lipschitz in q (a point robot: L = 1), a clearance c > 0 at q certifies the whole
 ball of radius c / L around q, so segments are walked in certified steps ("sphere tracing"):
 the check is exact, not sampled, and stops early in tight spots only when the clearance drops
-below ``min_clearance``. Robots that know each segment's least clearance in closed form (a point
-among boxes: ``exact_segment_clearance``) are checked that way instead, in one call.
+below ``min_clearance``.
 """
 from __future__ import annotations
 
@@ -21,8 +20,7 @@ class Validation:
     valid: bool
     #: index of the first segment found in collision (or -1)
     segment: int = -1
-    #: smallest clearance along the path (unit lengths): exact where the robot gives each
-    #: segment's least clearance, else the least that tracing saw (at or above the true one)
+    #: smallest clearance seen along the path (unit lengths)
     min_clearance: float = float("inf")
     reason: str = ""
 
@@ -50,16 +48,6 @@ def validate_path(
         c = float(robot.exact_clearance(path)[0])
         ok = c > min_clearance
         return Validation(ok, -1 if ok else 0, c, "" if ok else "point in collision")
-    if getattr(robot, "exact_segment_clearance", False):
-        # each segment's least clearance in closed form (a point among boxes): the same verdict
-        # as tracing, the true minimum, 0.2-0.4x its time on the planners' indoor paths
-        c = robot.segments_clearance(a, b)
-        lowest = float(c.min())
-        bad = c <= min_clearance
-        if bad.any():
-            seg = int(np.argmax(bad))
-            return Validation(False, seg, lowest, f"collision on segment {seg}")
-        return Validation(True, -1, lowest, "")
     seg_len = np.linalg.norm(b - a, axis=1)
     u = (b - a) / np.maximum(seg_len, 1e-300)[:, None]
     # trace each segment from both ends: half the rounds of a one-way walk

@@ -360,41 +360,6 @@ def test_segments_clear_among_boxes_is_exact_and_agrees_with_tracing() -> None:
     assert shortened >= 5
 
 
-@pytest.mark.parametrize("dim,radius", [(2, 0.0), (3, 0.01)])
-def test_validate_path_among_boxes_in_closed_form_agrees_with_tracing(dim, radius) -> None:
-    """Among boxes validate_path takes each segment's exact least clearance: the same verdicts
-    as sphere tracing, the first colliding segment along the path, and a least clearance at or
-    below the one tracing saw (tracing only samples it)."""
-    from ntrl_core.scene.boxes import Boxes
-
-    rng = np.random.default_rng(8 + dim)
-    boxes = Boxes(rng.uniform(-0.4, 0.4, (10, dim)), rng.uniform(0.05, 0.2, (10, dim)),
-                  angle=rng.uniform(0, np.pi, 10) if dim == 2 else None)
-    rob = PointRobot(Scene(dim, [-0.5] * dim, [0.5] * dim, [boxes]), radius=radius)
-    assert rob.exact_segment_clearance
-
-    class Traced:  # the same robot without the closed form
-        def __getattr__(self, k):
-            return False if k == "exact_segment_clearance" else getattr(rob, k)
-
-    valid = 0
-    for _ in range(150):
-        path = rob.scene.sample_free(int(rng.integers(2, 6)), rng, margin=0.01)
-        # short hops: about half the paths stay clear
-        path = path[:1] + 0.3 * np.cumsum(np.concatenate([np.zeros((1, dim)), np.diff(path, axis=0)]), 0)
-        path = np.clip(path, -0.49, 0.49)
-        got, ref = validate_path(rob, path), validate_path(Traced(), path)
-        assert got.valid == ref.valid
-        if not got.valid:  # the first colliding segment (tracing's rounds may meet a later one first)
-            first = next(k for k in range(len(path) - 1) if not validate_path(Traced(), path[k : k + 2]).valid)
-            assert got.segment == first
-        else:
-            valid += 1
-            assert got.min_clearance <= ref.min_clearance + 1e-12
-            assert got.min_clearance > 1e-6
-    assert 20 < valid < 130
-
-
 def test_segments_clear_traces_only_the_gaps_the_probes_leave_open() -> None:
     """Segments running along a wall a few thousandths off it: with probes, only the gaps
     between probes are traced, each from its probed ends, so the same verdicts take several

@@ -567,61 +567,6 @@ def test_segment_box_distance_matches_dense_samples():
             assert want - tol - 1e-12 <= got[i] <= want + 1e-12, (dim, i)
 
 
-@pytest.mark.parametrize("dim,rotated", [(2, False), (2, True), (3, False), (3, True)])
-def test_box_segments_distance_is_exact_below_its_bound(dim, rotated):
-    """Boxes.segments_distance against dense samples: the least distance to any box along each
-    segment (0 for segments that meet a box, also when both ends are outside it), capped by the
-    bound it is given; segments of zero length and parallel to a face included."""
-    rng = np.random.default_rng(21 + dim + 2 * rotated)
-    boxes = _random_boxes(rng, 6, dim, rotated, (-1, 1), (0.2, 0.6))
-    k = boxes.corners()[rng.integers(0, 6, 300), rng.integers(0, 2 ** dim, 300)]
-    a = k + rng.normal(scale=0.4, size=(300, dim))
-    b = k + rng.normal(scale=0.4, size=(300, dim))
-    b[:40, 0] = a[:40, 0]
-    b[40:50] = a[40:50]
-    least, spacing = _segment_min_sampled(boxes, a, b)
-    want = np.maximum(least, 0.0)
-    free = np.inf * np.ones(len(a))
-    got = boxes.segments_distance(a, b, free)
-    assert np.isinf(free).all()  # the bound is not written to
-    assert (got <= want + 1e-12).all() and (got >= want - spacing - 1e-12).all()
-    met = least < -spacing
-    assert met.sum() > 20 and got[met].max() < 1e-12
-    assert ((got > 0) & (got < 0.1)).sum() > 20  # many segments pass close to a box
-    # with the ends' distances as the bound (as Scene.segments_clearance gives it): the same
-    ends = np.minimum(boxes.exact_distance(a), boxes.exact_distance(b))
-    out = boxes.segments_distance(a, b, ends)
-    outside = ends > 0
-    np.testing.assert_allclose(out[outside], got[outside], atol=1e-12)
-    np.testing.assert_array_equal(out[~outside], ends[~outside])
-    capped = boxes.segments_distance(a, b, np.full(len(a), 0.05))
-    np.testing.assert_allclose(capped, np.minimum(got, 0.05), atol=1e-12)
-
-
-def test_scene_segments_clearance_walls_radius_and_kinds():
-    """Scene.segments_clearance: each segment's least clearance in unit lengths, walls (at the
-    ends) and boxes, the robot's radius taken off; scenes with an obstacle kind that has no
-    exact segment distance say so."""
-    from ntrl_core.robot import PointRobot
-
-    sc = Scene(2, [0, 0], [4, 2], [Boxes([[2.0, 1.0]], [[0.4, 0.4]])])
-    assert sc.exact_segment_clearance
-    u = sc.to_unit(np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 1.0], [0.05, 0.5], [0.5, 1.5]]))
-    v = sc.to_unit(np.array([[3.5, 0.5], [3.5, 1.5], [3.5, 1.0], [0.05, 1.5], [3.5, 1.5]]))
-    got = sc.segments_clearance(u, v) * sc.scale
-    # below the box: 0.3 from it, 0.5 from the floor (at the ends: 0.5 from the side walls)
-    np.testing.assert_allclose(got[[0, 3, 4]], [0.3, 0.05, 0.3], atol=1e-12)
-    assert got[1] <= 0 and got[2] <= 0
-    rob = PointRobot(sc, radius=0.1)
-    np.testing.assert_allclose(rob.segments_clearance(u, v)[[0, 4]] * sc.scale, [0.2, 0.2], atol=1e-12)
-    assert rob.exact_segment_clearance
-    occ = np.zeros((4, 4), dtype=bool)
-    img = Scene(2, [0, 0], [1, 1], [OccupancyImage(occ, [0, 0], [1, 1])])
-    assert not img.exact_segment_clearance and not PointRobot(img).exact_segment_clearance
-    with pytest.raises(NotImplementedError):
-        img.segments_clearance(u, v)
-
-
 def test_scene_segments_free_walls_radius_and_kinds():
     """Scene.segments_free: unit coordinates, the walls by the ends, the robot's radius added to
     the margin; scenes with an obstacle kind that has no exact segment test say so."""

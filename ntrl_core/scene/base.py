@@ -231,29 +231,6 @@ class Scene:
             free[idx] = ok
         return free
 
-    @property
-    def exact_segment_clearance(self) -> bool:
-        """segments_clearance can answer: every obstacle kind has an exact segment distance."""
-        return all(hasattr(ob, "segments_distance") for ob in self.obstacles)
-
-    def segments_clearance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The least clearance along each segment a -> b, exactly (no sampling), where
-        exact_segment_clearance holds. a, b: (N, dim) unit coords -> (N,): the minimum where it is
-        positive; <= 0 where the segment touches or enters an obstacle or a wall."""
-        if not self.exact_segment_clearance:
-            raise NotImplementedError("an obstacle kind of this scene has no exact segment distance")
-        a = np.asarray(a, dtype=np.float64).reshape(-1, self.dim)
-        b = np.asarray(b, dtype=np.float64).reshape(-1, self.dim)
-        # the ends bound the answer; the walls' least clearance along a segment is at an end
-        # (the free box is convex), so only the obstacles can lower it
-        ends = self.exact_clearance(np.concatenate([a, b])).reshape(2, -1)
-        c = np.minimum(ends[0], ends[1])
-        if self.obstacles:
-            xa, xb = a * self._scale + self._center, b * self._scale + self._center
-            for ob in self.obstacles:
-                c = np.minimum(c, ob.segments_distance(xa, xb, c * self._scale) / self._scale)
-        return c
-
     def is_free(self, u: np.ndarray) -> np.ndarray:
         """Exact occupancy test, cheaper than the clearance where the obstacle kind allows
         (pixel lookup for images). u: (N, dim) unit coords -> (N,) bool (strictly inside the

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from .base import SceneError, all_columns
-from .segments import TINY, segment_box_distance, segments_clear_of_boxes, slab_hits
+from .segments import segments_clear_of_boxes
 
 #: (points x boxes) elements per chunk of exact_distance
 _CHUNK_ELEMS = 1 << 16
@@ -260,55 +260,21 @@ class Boxes:
         a = np.asarray(a, dtype=np.float64).reshape(-1, self.dim)
         b = np.asarray(b, dtype=np.float64).reshape(-1, self.dim)
         out = np.empty(len(a), dtype=bool)
-        axes, off, h = self._axis_frames()[0], *self._slab()
+        axes, off, half = self._axis_frames()
+        slab = self._cache.get("slab")
+        if slab is None:  # (dim, 1, M) half sizes and offsets
+            slab = self._cache["slab"] = (np.stack(half)[:, None, :], np.stack(off)[:, None, :])
         step = max(1, _CHUNK_ELEMS // len(self))
         for i in range(0, len(a), step):
             pa, pb = a[i : i + step], b[i : i + step]
-            ca, d = self._segment_frames(pa, pb, axes, off)
-            out[i : i + step] = segments_clear_of_boxes(ca, d, h, margin, np.arange(len(pa))[:, None], len(pa))
-        return out
-
-    def _slab(self) -> tuple[np.ndarray, np.ndarray]:
-        """(dim, 1, M) offsets and half sizes of the boxes along their axes, cached."""
-        slab = self._cache.get("slab")
-        if slab is None:
-            _, off, half = self._axis_frames()
-            slab = self._cache["slab"] = (np.stack(off)[:, None, :], np.stack(half)[:, None, :])
-        return slab
-
-    def _segment_frames(self, a: np.ndarray, b: np.ndarray, axes: list[np.ndarray],
-                        off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Box-frame coordinates of segment starts a (n, dim) -> (dim, n, M) and of the
-        directions b - a -> (dim, n, M), or (dim, n, 1) for axis-aligned boxes."""
-        if self.rotated:
-            return (np.stack([a @ axes[k] - off[k, 0] for k in range(self.dim)]),
-                    np.stack([(b - a) @ axes[k] for k in range(self.dim)]))
-        return a.T[:, :, None] - off, (b - a).T[:, :, None]
-
-    def segments_distance(self, a: np.ndarray, b: np.ndarray, upper: np.ndarray) -> np.ndarray:
-        """Exact distance from each segment a -> b to the nearest box, where it is below upper,
-        in closed form (scene/segments.py): min(distance, upper), 0 where the segment touches or
-        enters a box. a, b: (N, dim) scene units, upper: (N,) (e.g. the ends' distances, which
-        bound it: boxes that the segment meets only grown by more than upper are skipped) -> (N,)."""
-        a = np.asarray(a, dtype=np.float64).reshape(-1, self.dim)
-        b = np.asarray(b, dtype=np.float64).reshape(-1, self.dim)
-        out = np.array(upper, dtype=np.float64).reshape(-1)  # a copy: lowered in place
-        axes, off, h = self._axis_frames()[0], *self._slab()
-        step = max(1, _CHUNK_ELEMS // len(self))
-        for i in range(0, len(a), step):
-            pa, pb, r = a[i : i + step], b[i : i + step], out[i : i + step]
-            live = r > 0
-            if not live.any():
-                continue
-            ca, d = self._segment_frames(pa, pb, axes, off)
-            inv = 1.0 / np.where(np.abs(d) < TINY, TINY, d)
-            # the box grown by r along its axes holds every point within r of it
-            near = slab_hits(ca, inv, h + (np.where(live, r, 0.0)[None, :, None] + 2 * TINY)) & live[:, None]
-            seg, box = np.nonzero(near)
-            if len(seg):
-                dn = d[:, seg, box] if d.shape[2] > 1 else d[:, seg, 0]
-                dist = segment_box_distance(ca[:, seg, box], dn, h[:, 0, box])
-                np.minimum.at(r, seg, dist)
+            # box-frame coordinates of a (dim, n, M) and of b - a (dim, n, M or 1)
+            if self.rotated:
+                ca = np.stack([pa @ axes[k] - off[k] for k in range(self.dim)])
+                d = np.stack([(pb - pa) @ axes[k] for k in range(self.dim)])
+            else:
+                ca = pa.T[:, :, None] - slab[1]
+                d = (pb - pa).T[:, :, None]
+            out[i : i + step] = segments_clear_of_boxes(ca, d, slab[0], margin, np.arange(len(pa))[:, None], len(pa))
         return out
 
     def _all_boxes_one(self, i: int, x: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """A/B: validate_path among boxes by each segment's exact least clearance (new) vs sphere
 tracing (old), alternating problem by problem (Scene.exact_segment_clearance patched to False
-for old). Usage: ab_validate.py RUN PLANNER N."""
+for old). Usage: ab_validate.py RUN PLANNER N. Runs against commit 64b2701 only: the change was
+reverted (docs/RESULTS.md 2r), so Scene.exact_segment_clearance no longer exists."""
 import sys
 sys.path.insert(0, "/work/main"); sys.path.insert(0, "/work/main/scripts")
 import torch, numpy as np
