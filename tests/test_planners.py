@@ -751,9 +751,9 @@ def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -
 
 @pytest.mark.parametrize("m,dof", [(19, 2), (19, 3), (11, 3), (7, 6)])
 def test_spread_directions_are_unit_far_apart_and_turned_rigidly(m, dof) -> None:
-    """MPPI's spread directions: unit vectors, in 2D evenly spaced on the circle, elsewhere far
-    further apart than random ones (the smallest angle between two); the bank turns the whole
-    set by rotations, which keep every angle; and the rotations are not all alike."""
+    """MPPI's spread directions: unit vectors, in 2D evenly spaced on the circle, elsewhere much
+    farther apart than random ones (the smallest angle between two); the bank turns the whole
+    set by orthogonal maps, which keep every angle; and the maps are not all alike."""
     from ntrl_core.planners.mppi import spread_bank, spread_directions
 
     def least_angle(x):
