@@ -1,6 +1,7 @@
 """Sampling MPC (MPPI) over a cost-to-go, as in the NTRL demo, batched over problems.
 
-Per iteration and problem: K action sequences of horizon H from N(mean, sigma), each action
+Per iteration and problem: K action sequences of horizon H around the mean (along evenly spread
+directions under a random rotation by default, or from N(mean, sigma) as the demo), each action
 clamped to a step bound that grows with the clearance of the current state (a step shorter than
 the clearance cannot collide); rollouts x_{t+1} = x_t + u_t; cost
 w_first T(x_1, g) + w_last T(x_H, g) + a barrier on rollout states whose clearance is below a
