@@ -779,8 +779,21 @@ def test_spread_directions_are_unit_far_apart_and_turned_rigidly(m, dof) -> None
 
 @pytest.mark.parametrize("spread", [True, False])
 def test_mppi_plans_around_a_disc_with_spread_or_gaussian_rollouts(spread) -> None:
+    """Either kind of draw plans around the disc, and each draws only its own kind: the spread
+    one picks rotations (integers), never Gaussian noise, the other the reverse."""
+
+    class OnlyDraws:  # the planner's generator, refusing the kind of draw the setting must not use
+        def __init__(self, rng, refused):
+            self.rng, self.refused = rng, refused
+
+        def __getattr__(self, name):
+            if name == self.refused:
+                raise AssertionError(f"{name} drawn with spread={spread}")
+            return getattr(self.rng, name)
+
     rob = disc_robot()
     pl = MPPIPlanner(rob, EuclideanCostToGo(2), MPPIConfig(spread=spread, march=no_join(MarchConfig())))
+    pl.rng = OnlyDraws(pl.rng, "standard_normal" if spread else "integers")
     for s, g in [([-0.3, 0.01], [0.3, 0.0]), ([0.0, -0.35], [0.02, 0.35])]:
         r = pl.plan(np.array(s), np.array(g), time_limit=10.0)
         assert_valid(rob, r, s, g)

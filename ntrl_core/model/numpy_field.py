@@ -193,31 +193,26 @@ class NumpyField:
     # --- the metric ------------------------------------------------------------------------
     def time_from_embeddings(self, qs: np.ndarray, qg: np.ndarray, fs: np.ndarray, fg: np.ndarray) -> np.ndarray:
         """(n, dof) configurations and their (n, latent) embeddings -> T (n,)."""
-        if self.metric == "l1linf":
-            kd = self.k * np.sqrt(_group_major(fs - fg, self.groups, self.group_size) ** 2 + self.eps)
-            top = kd.max(0)
-            lse = top + np.log(np.exp(kd - top).sum(0))  # (n, groups)
-            t = self.c * ((lse - math.log(self.group_size)) / self.k).sum(-1)
-        else:
-            t = self.c * np.sqrt(np.square(fs - fg).sum(-1) + self.eps)
-        if self.prior:
-            t = t + np.sqrt(np.square(qs - qg).sum(-1) + 1e-12)
-        return t
+        return self._time_of_differences(qs - qg, fs - fg)
 
     def time_to_goals(self, qs: np.ndarray, goals: np.ndarray, fs: np.ndarray, fg: np.ndarray, k: int) -> np.ndarray:
         """time_from_embeddings for k configurations per goal, without repeating the goals:
         qs (P k, dof), fs (P k, latent) in goal order; goals (P, dof), fg (P, latent) -> (P k,)."""
         p = len(goals)
-        diff = (fs.reshape(p, k, -1) - fg[:, None]).reshape(p * k, -1)
+        return self._time_of_differences((qs.reshape(p, k, -1) - goals[:, None]).reshape(p * k, -1),
+                                         (fs.reshape(p, k, -1) - fg[:, None]).reshape(p * k, -1))
+
+    def _time_of_differences(self, dq: np.ndarray, df: np.ndarray) -> np.ndarray:
+        """T from the configurations' differences dq (n, dof) and the embeddings' df (n, latent)."""
         if self.metric == "l1linf":
-            kd = self.k * np.sqrt(_group_major(diff, self.groups, self.group_size) ** 2 + self.eps)
+            kd = self.k * np.sqrt(_group_major(df, self.groups, self.group_size) ** 2 + self.eps)
             top = kd.max(0)
             lse = top + np.log(np.exp(kd - top).sum(0))  # (n, groups)
             t = self.c * ((lse - math.log(self.group_size)) / self.k).sum(-1)
         else:
-            t = self.c * np.sqrt(np.square(diff).sum(-1) + self.eps)
+            t = self.c * np.sqrt(np.square(df).sum(-1) + self.eps)
         if self.prior:
-            t = t + np.sqrt(np.square(qs.reshape(p, k, -1) - goals[:, None]).sum(-1) + 1e-12).reshape(-1)
+            t = t + np.sqrt(np.square(dq).sum(-1) + 1e-12)
         return t
 
     def time_and_grad(self, x: np.ndarray, goals: np.ndarray, fg: np.ndarray, floor: float

@@ -261,22 +261,17 @@ def spread_directions(m: int, dof: int, rounds: int = 400) -> np.ndarray:
     if dof == 2:
         a = 2 * np.pi * np.arange(m) / m
         x = np.stack([np.cos(a), np.sin(a)], axis=1)
-        x.flags.writeable = False
-        return x
-    x = np.random.default_rng(0).standard_normal((m, dof))
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    if m == 1 or dof < 2:
-        x.flags.writeable = False
-        return x
-    s = dof - 1
-    for i in range(rounds):
-        d = x[:, None] - x[None]  # (m, m, dof)
-        r2 = (d * d).sum(-1) + np.eye(m)
-        force = (d / r2[..., None] ** ((s + 2) / 2)).sum(1)
-        force -= (force * x).sum(1, keepdims=True) * x  # along the sphere
-        step = 0.5 / (1 + i) ** 0.5 / np.abs(force).max() / m  # a fraction of the spacing
-        x += step * force
+    else:
+        x = np.random.default_rng(0).standard_normal((m, dof))
         x /= np.linalg.norm(x, axis=1, keepdims=True)
+        for i in range(rounds if m > 1 and dof > 2 else 0):
+            d = x[:, None] - x[None]  # (m, m, dof)
+            r2 = (d * d).sum(-1) + np.eye(m)
+            force = (d / r2[..., None] ** ((dof + 1) / 2)).sum(1)  # Riesz exponent s = dof - 1
+            force -= (force * x).sum(1, keepdims=True) * x  # along the sphere
+            step = 0.5 / (1 + i) ** 0.5 / np.abs(force).max() / m  # a fraction of the spacing
+            x += step * force
+            x /= np.linalg.norm(x, axis=1, keepdims=True)
     x.flags.writeable = False
     return x
 
