@@ -28,18 +28,18 @@ class Stepper:
         """init_state for plan_by_march; problems 0..P-1 are the forward ones."""
 
         def init_state(S: np.ndarray, G: np.ndarray):
-            frozen = torch.zeros(len(S), dtype=torch.bool)
+            frozen = np.zeros(len(S), dtype=bool)
             if frozen_forward:
                 frozen[:P] = True
             return {"frozen": frozen}, False
 
         return init_state
 
-    def __call__(self, x, g, state, free):
+    def __call__(self, x: np.ndarray, g: np.ndarray, state: dict[str, np.ndarray], free: np.ndarray) -> np.ndarray:
         self.sizes.append(len(x))
         d = g - x
-        u = 0.05 * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return torch.where(state["frozen"][:, None], x, x + u)
+        u = 0.05 * d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        return np.where(state["frozen"][:, None], x, x + u)
 
 
 def run(start, goal, cfg: MarchConfig, stepper: Stepper, frozen_forward: bool):
@@ -88,7 +88,7 @@ def test_reverse_problems_wait_for_their_turn() -> None:
     rob = free_robot()
 
     def init_state(S2: np.ndarray, G2: np.ndarray):
-        frozen = torch.zeros(len(S2), dtype=torch.bool)
+        frozen = np.zeros(len(S2), dtype=bool)
         frozen[0] = True  # the first problem's forward march is stuck
         return {"frozen": frozen}, False
 
@@ -111,7 +111,7 @@ def test_failure_reports_the_forward_path() -> None:
     st = Stepper()
 
     def init_state(S2, G2):
-        return {"frozen": torch.ones(len(S2), dtype=torch.bool)}, False
+        return {"frozen": np.ones(len(S2), dtype=bool)}, False
 
     (r,) = plan_by_march("test", free_robot(), EuclideanCostToGo(2), s[None], g[None], 5.0, st,
                          init_state, cfg, None)
@@ -216,21 +216,20 @@ def test_an_escape_jump_is_certified_from_the_last_state_of_the_path() -> None:
 
     # unit box; a wall at x = -0.1 (|y| < 0.2) between the head and its goal
     rob = PointRobot(Scene(2, [-0.5, -0.5], [0.5, 0.5], [Boxes([[-0.1, 0.0]], [[0.04, 0.4]])]))
-    x = torch.tensor([[-0.3, 0.0]])  # the last state of the path, left of the wall
-    x_new = torch.tensor([[0.05, 0.02]])  # a head placed right of the wall
-    g = torch.tensor([[0.4, 0.0]])
+    x = np.array([[-0.3, 0.0]])  # the last state of the path, left of the wall
+    x_new = np.array([[0.05, 0.02]])  # a head placed right of the wall
+    g = np.array([[0.4, 0.0]])
     cost = EuclideanCostToGo(2)
-    cost.set_goals(g)
-    idx = torch.tensor([0])
+    cost.set_goals(torch.from_numpy(g).float())
+    idx = np.array([0])
     cfg = dataclasses.replace(MarchConfig(), escape_samples=256)
-    lo, hi = torch.tensor(rob.lower, dtype=torch.float32), torch.tensor(rob.upper, dtype=torch.float32)
+    lo, hi = np.asarray(rob.lower, dtype=np.float64), np.asarray(rob.upper, dtype=np.float64)
     jumped = 0
     for seed in range(20):
-        anchor = x_new.clone()  # no net move over the window: stalled
-        out = _escape_stalls(rob, cost, x, x_new, g, idx, anchor, torch.zeros(1), cfg,
-                             torch.Generator().manual_seed(seed), lo, hi)
-        if not torch.equal(out, x_new):
+        anchor = x_new.copy()  # no net move over the window: stalled
+        out = _escape_stalls(rob, cost, x, x_new, g, idx, anchor, np.zeros(1), cfg,
+                             np.random.default_rng(seed), lo, hi)
+        if not np.array_equal(out, x_new):
             jumped += 1
-            seg = np.stack([x[0].double().numpy(), out[0].double().numpy()])
-            assert validate_path(rob, seg).valid, out
+            assert validate_path(rob, np.stack([x[0], out[0]])).valid, out
     assert jumped >= 10  # around the wall's ends there is always somewhere lower to go

@@ -2,7 +2,7 @@
 
 ``march`` is the loop both field planners run: all problems advance together, one batched step
 per iteration; each iteration also tries to join the goal with a straight segment that the
-(torch) clearance certifies, and finished problems leave the batch so the cost does not grow.
+clearance certifies, and finished problems leave the batch so the cost does not grow.
 A head that stops making way (a local minimum of the learned field) jumps, along a certified
 segment, to a nearby point of lower T.
 """
@@ -161,38 +161,36 @@ class MarchConfig:
     escape_uphill: bool = True
     #: clearance below which a rollout / step is penalised or refused
     margin: float = 2e-3
+    #: the tensors the cost-to-go sees (the loop itself computes in float64 numpy on the host)
     dtype: torch.dtype = torch.float32
     device: str = "cpu"
 
 
-StepFn = Callable[[Tensor, Tensor, dict[str, Tensor], Tensor], Tensor]
+StepFn = Callable[[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray], np.ndarray]
 
 
-def clearance_of(robot: Robot, x: Tensor) -> Tensor:
-    """x: (..., dof) -> (...) robot clearance, no graph."""
-    shp = x.shape[:-1]
-    return robot.clearance(x.reshape(-1, x.shape[-1])).reshape(shp)
+def cost_tensor(a: np.ndarray, cfg: MarchConfig) -> Tensor:
+    """A host array as the tensor the cost-to-go sees (cfg's dtype, on cfg's device)."""
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device=cfg.device, dtype=cfg.dtype)
 
 
-def joins_goal(robot: Robot, x: Tensor, g: Tensor, cfg: MarchConfig, pairs: tuple[Tensor, Tensor] | None = None
-               ) -> tuple[Tensor, Tensor, Tensor | None]:
+def joins_goal(robot: Robot, x: np.ndarray, g: np.ndarray, cfg: MarchConfig,
+               pairs: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """x, g: (P, dof) -> (joined (P,) bool, clearance at x (P,), heads joined (K,) bool or None).
 
     joined: the straight segment x->g is certified by clearance samples (one clearance call).
     pairs: (a, b) (K,) positions in x of heads to join to each other in the same call.
     """
     P = len(x)
-    # in numpy on the host: the torch ops around the certificate cost more than it (docs/RESULTS.md 2h)
-    xn, gn = host(x), host(g)
     if pairs is not None:
-        a, b = pairs[0].cpu().numpy(), pairs[1].cpu().numpy()
-        xn, gn = np.concatenate([xn, xn[a]]), np.concatenate([gn, xn[b]])
-    okn, cn = segments_certified_np(robot, xn, gn, cfg.connect_margin, cfg.connect_samples, cfg.device,
-                                    cfg.connect_stride)
+        a, b = pairs
+        x, g = np.concatenate([x, x[a]]), np.concatenate([g, x[b]])
+    ok, c = segments_certified_np(robot, x, g, cfg.connect_margin, cfg.connect_samples, cfg.device,
+                                  cfg.connect_stride)
     if math.isfinite(cfg.connect_radius):
-        okn &= np.linalg.norm(gn - xn, axis=-1) <= cfg.connect_radius
-    ok, c0 = torch.from_numpy(okn).to(x.device), torch.from_numpy(cn[:P, 0]).to(device=x.device, dtype=x.dtype)
-    return ok[:P], c0, None if pairs is None else ok[P:]
+        ok &= np.linalg.norm(g - x, axis=-1) <= cfg.connect_radius
+    return ok[:P], c[:P, 0], None if pairs is None else ok[P:]
 
 
 def host(t: Tensor) -> np.ndarray:
@@ -259,7 +257,7 @@ def march(
     starts: np.ndarray,
     goals: np.ndarray,
     step: StepFn,
-    state: dict[str, Tensor],
+    state: dict[str, np.ndarray],
     cfg: MarchConfig,
     deadline: float,
     goals_set: bool = False,
@@ -269,8 +267,11 @@ def march(
 ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run the batched loop. starts, goals: (P, dof) float64 (already checked).
 
-    step(x (A, dof), g (A, dof), state (tensors (A, ...)), free radius (A,) = clearance / L) -> x_new (A, dof)
-    advances the A active problems; ``state`` (e.g. MPPI's mean actions) is compacted with them.
+    step(x (A, dof), g (A, dof), state (arrays (A, ...)), free radius (A,) = clearance / L) -> x_new (A, dof)
+    advances the A active problems, all float64 numpy arrays; ``state`` (e.g. MPPI's mean
+    actions) is compacted with them. The loop runs in numpy on the host whatever the device:
+    on a plan's one or two heads torch's per-op dispatch cost more than its arithmetic
+    (docs/RESULTS.md 2s); only the cost-to-go sees tensors (``cost_tensor``).
     goals_set: the caller already called cost.set_goals(goals) (saves re-embedding the goals).
     partners: (P,) int, optional: problem partners[p] solves the same task the other way round;
     each iteration tries to join the two heads with a certified segment, and a pair ends as soon
@@ -283,35 +284,33 @@ def march(
     """
     t0 = time.perf_counter()
     P, dof = starts.shape
-    dt, dev = cfg.dtype, cfg.device
-    X0 = torch.as_tensor(starts, dtype=dt, device=dev)
-    G = torch.as_tensor(goals, dtype=dt, device=dev)
+    X0 = np.asarray(starts, dtype=np.float64)
+    G = np.asarray(goals, dtype=np.float64)
     # visited states, one record per iteration (no (P, max_iters) buffer: max_iters may be huge)
-    rec_idx: list[Tensor] = []
-    rec_x: list[Tensor] = []
+    rec_idx: list[np.ndarray] = []
+    rec_x: list[np.ndarray] = []
     reached = np.zeros(P, dtype=bool)
     met = np.zeros(P, dtype=bool)
     seconds = np.zeros(P)
-    idx = torch.arange(P, device=dev)
-    part = None if partners is None else torch.as_tensor(partners, dtype=torch.long, device=dev)
-    x, g = X0.clone(), G
+    idx = np.arange(P)
+    part = None if partners is None else np.asarray(partners, dtype=np.int64)
+    x, g = X0.copy(), G
     sleeping = None
     if dormant is not None and bool(np.any(dormant)):
-        sleeping = {"idx": idx[torch.as_tensor(dormant, device=dev)], "state": state}
-        awake = torch.as_tensor(~dormant, device=dev)
+        sleeping = {"idx": idx[dormant], "state": state}
+        awake = ~np.asarray(dormant, dtype=bool)
         idx, x, g = idx[awake], x[awake], g[awake]
         state = {k: v[awake] for k, v in state.items()}
         if goals_set:
-            _keep_goals(cost, awake, g)
+            _keep_goals(cost, awake, g, cfg)
     if not goals_set:
-        cost.set_goals(g)
-    lo = torch.as_tensor(robot.lower, dtype=dt, device=dev)
-    hi = torch.as_tensor(robot.upper, dtype=dt, device=dev)
+        cost.set_goals(cost_tensor(g, cfg))
+    lo, hi = np.asarray(robot.lower, dtype=np.float64), np.asarray(robot.upper, dtype=np.float64)
     L = lipschitz_bound(robot)
     # where each problem was when the stall window began and how far it travelled since (by
     # problem id; a reverse problem woken in mid-window starts from its start)
-    anchor, travel = X0.clone(), torch.zeros(P, dtype=dt, device=dev)
-    gen = torch.Generator(device=dev).manual_seed(0)
+    anchor, travel = X0.copy(), np.zeros(P)
+    rng = np.random.default_rng(0)
     pairs, pairs_of = None, None  # the heads' pairs among the active problems, for which idx
     # no_grad, not inference_mode: goal embeddings made here may enter a gradient step later
     with torch.no_grad():
@@ -321,37 +320,36 @@ def march(
             if part is not None and sleeping is None and idx is not pairs_of:  # the active set changed
                 pairs, pairs_of = _pairs(idx, part), idx
             done, c, joined = joins_goal(robot, x, g, cfg, pairs)
-            if bool(done.any()):
-                reached[idx[done].cpu().numpy()] = True
+            reached[idx[done]] = True
             if pairs is not None:
                 done = done | _meets_partner(idx, pairs, joined, done, met)
-            if bool(done.any()):
-                seconds[idx[done].cpu().numpy()] = time.perf_counter() - t0
+            if done.any():
+                seconds[idx[done]] = time.perf_counter() - t0
                 keep = ~done
                 idx, x, g = idx[keep], x[keep], g[keep]
                 state = {k: v[keep] for k, v in state.items()}
                 c = c[keep]
                 if len(idx) == 0:
                     break
-                _keep_goals(cost, keep, g)
+                _keep_goals(cost, keep, g, cfg)
             if it == cfg.max_iters or time.perf_counter() > deadline:
                 break
             if sleeping is not None and it >= wake_after:
-                idx, x, g, state, c = _wake(robot, sleeping, idx, x, g, state, c, X0, G, part)
+                idx, x, g, state, c = _wake(robot, sleeping, idx, x, g, state, c, X0, G, part, cfg)
                 sleeping = None
-                cost.set_goals(g)
-            x_new = torch.minimum(torch.maximum(step(x, g, state, c / L), lo), hi)
+                cost.set_goals(cost_tensor(g, cfg))
+            x_new = np.minimum(np.maximum(step(x, g, state, c / L), lo), hi)
             if cfg.stall_window > 0:
-                travel.index_add_(0, idx, (x_new - x).norm(dim=-1))  # idx has no repeats
+                travel[idx] += np.linalg.norm(x_new - x, axis=-1)  # idx has no repeats
                 if (it + 1) % cfg.stall_window == 0:
-                    x_new = _escape_stalls(robot, cost, x, x_new, g, idx, anchor, travel, cfg, gen, lo, hi)
+                    x_new = _escape_stalls(robot, cost, x, x_new, g, idx, anchor, travel, cfg, rng, lo, hi)
             x = x_new
             rec_idx.append(idx)
             rec_x.append(x)
     seconds[~(reached | met)] = time.perf_counter() - t0
     if rec_idx:
-        I = torch.cat(rec_idx).cpu().numpy()
-        Xs = torch.cat(rec_x).double().cpu().numpy()
+        I = np.concatenate(rec_idx)
+        Xs = np.concatenate(rec_x)
         order = np.argsort(I, kind="stable")  # per problem, in iteration order
         counts = np.bincount(I, minlength=P)
         per = np.split(Xs[order], np.cumsum(counts)[:-1])
@@ -360,16 +358,16 @@ def march(
         per = [np.zeros((0, dof))] * P
     paths = []
     for p in range(P):
-        path = np.concatenate([starts[p][None], per[p]])  # the exact start, not a float32 copy
+        path = np.concatenate([starts[p][None], per[p]])
         if reached[p]:
             path = np.concatenate([path, goals[p][None]], axis=0)
         paths.append(path)
     return paths, reached, counts, seconds, met
 
 
-def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Tensor, idx: Tensor,
-                   anchor: Tensor, travel: Tensor, cfg: MarchConfig, gen: torch.Generator,
-                   lo: Tensor, hi: Tensor) -> Tensor:
+def _escape_stalls(robot: Robot, cost: CostToGo, x: np.ndarray, x_new: np.ndarray, g: np.ndarray,
+                   idx: np.ndarray, anchor: np.ndarray, travel: np.ndarray, cfg: MarchConfig,
+                   rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """At the end of a stall window: the heads after this iteration, x_new (A, dof), except that a
     head that stalled jumps out of its local minimum instead (see MarchConfig), along a segment
     certified from its position x (A, dof) before the step (the last state of its path).
@@ -378,104 +376,107 @@ def _escape_stalls(robot: Robot, cost: CostToGo, x: Tensor, x_new: Tensor, g: Te
     with ``subset(rows)`` evaluate the stalled problems' goals through it; others have their
     goals swapped for one call and then restored.
     """
-    net = (x_new - anchor[idx]).norm(dim=-1)
+    net = np.linalg.norm(x_new - anchor[idx], axis=-1)
     stalled = (net < cfg.stall_distance) | (net < cfg.stall_ratio * travel[idx])
     anchor[idx] = x_new
     travel[idx] = 0.0
-    if not bool(stalled.any()):
+    if not stalled.any():
         return x_new
-    rows = torch.nonzero(stalled).squeeze(1)  # positions among the active problems
-    h, gs = x[rows], g[rows]
+    rows = np.nonzero(stalled)[0]  # positions among the active problems
+    h = x[rows]
     R, dof = h.shape
     M = cfg.escape_samples
-    u = torch.randn((R, M, dof), generator=gen, dtype=x.dtype, device=x.device)
-    u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    rad = cfg.escape_radius * torch.rand((R, M, 1), generator=gen, dtype=x.dtype, device=x.device).sqrt()
-    cand = torch.cat([h[:, None], torch.minimum(torch.maximum(h[:, None] + rad * u, lo), hi)], dim=1)
+    u = rng.standard_normal((R, M, dof))
+    u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+    rad = cfg.escape_radius * np.sqrt(rng.uniform(size=(R, M, 1)))
+    cand = np.concatenate([h[:, None], np.minimum(np.maximum(h[:, None] + rad * u, lo), hi)], axis=1)
     subset = getattr(cost, "subset", None)
     if subset is not None:  # the stalled problems' goals, without embedding them again
-        T = subset(rows).time(cand)
+        T = subset(torch.from_numpy(rows).to(cfg.device)).time(cost_tensor(cand, cfg))
     else:
-        cost.set_goals(gs)
+        cost.set_goals(cost_tensor(g[rows], cfg))
         try:
-            T = cost.time(cand)
+            T = cost.time(cost_tensor(cand, cfg))
         finally:
-            cost.set_goals(g)
-    T = torch.nan_to_num(T, nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
-    ok, _, _ = joins_goal(robot, h.repeat_interleave(M, dim=0), cand[:, 1:].reshape(R * M, dof),
+            cost.set_goals(cost_tensor(g, cfg))
+    T = np.nan_to_num(host(T), nan=1e6, posinf=1e6)  # (R, M + 1); column 0: the head
+    ok, _, _ = joins_goal(robot, np.repeat(h, M, axis=0), cand[:, 1:].reshape(R * M, dof),
                           dataclasses.replace(cfg, connect_radius=math.inf))
     okm = ok.reshape(R, M)
-    T_c = torch.where(okm, T[:, 1:], torch.full_like(T[:, 1:], math.inf))
-    best = T_c.argmin(dim=1)
-    move = T_c.gather(1, best[:, None])[:, 0] < T[:, 0]
+    T_c = np.where(okm, T[:, 1:], np.inf)
+    best = T_c.argmin(axis=1)
+    move = T_c[np.arange(R), best] < T[:, 0]
     if cfg.escape_uphill:
-        some = okm.any(dim=1)
-        # rows with no certified candidate get uniform weights; they do not move anyway
-        rnd = torch.multinomial(okm.to(x.dtype) + (~some)[:, None].to(x.dtype), 1, generator=gen)[:, 0]
-        best = torch.where(move, best, rnd)
+        some = okm.any(axis=1)
+        # a random certified candidate (rows with none do not move anyway)
+        pick = np.array([rng.choice(np.nonzero(r)[0]) if r.any() else 0 for r in okm], dtype=np.int64)
+        best = np.where(move, best, pick)
         move = move | some
-    if not bool(move.any()):
+    if not move.any():
         return x_new
-    x_new = x_new.clone()
+    x_new = x_new.copy()
     jump = rows[move]
     x_new[jump] = cand[move, 1 + best[move]]
     anchor[idx[jump]] = x_new[jump]
     return x_new
 
 
-def _keep_goals(cost: CostToGo, keep: Tensor, g: Tensor) -> None:
+def _keep_goals(cost: CostToGo, keep: np.ndarray, g: np.ndarray, cfg: MarchConfig) -> None:
     """Drop the goals of finished problems: keep (A,) bool; g: the kept goals. Costs that can
     select among their goals' embeddings (``keep_goals``) avoid embedding them again."""
     fn = getattr(cost, "keep_goals", None)
     if fn is not None:
-        fn(keep)
+        fn(torch.from_numpy(keep).to(cfg.device))
     else:
-        cost.set_goals(g)
+        cost.set_goals(cost_tensor(g, cfg))
 
 
-def _wake(robot: Robot, sleeping: dict, idx: Tensor, x: Tensor, g: Tensor, state: dict[str, Tensor],
-          c: Tensor, X0: Tensor, G: Tensor, part: Tensor | None):
+def _wake(robot: Robot, sleeping: dict, idx: np.ndarray, x: np.ndarray, g: np.ndarray,
+          state: dict[str, np.ndarray], c: np.ndarray, X0: np.ndarray, G: np.ndarray,
+          part: np.ndarray | None, cfg: MarchConfig):
     """Add the sleeping problems whose partner is still active to the batch."""
     w = sleeping["idx"]
     if part is not None:
-        active = torch.zeros(len(X0), dtype=torch.bool, device=x.device)
+        active = np.zeros(len(X0), dtype=bool)
         active[idx] = True
         w = w[active[part[w]]]
     if len(w) == 0:
         return idx, x, g, state, c
     full = sleeping["state"]
     xw = X0[w]
-    cw = clearance_of(robot, xw)
-    state = {k: torch.cat([v, full[k][w]]) for k, v in state.items()}
-    return torch.cat([idx, w]), torch.cat([x, xw]), torch.cat([g, G[w]]), state, torch.cat([c, cw])
+    cw = clearance_np(robot, xw, cfg.device)
+    state = {k: np.concatenate([v, full[k][w]]) for k, v in state.items()}
+    return (np.concatenate([idx, w]), np.concatenate([x, xw]), np.concatenate([g, G[w]]), state,
+            np.concatenate([c, cw]))
 
 
-def _pairs(idx: Tensor, part: Tensor) -> tuple[Tensor, Tensor]:
+def _pairs(idx: np.ndarray, part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions (a, b) among the active problems idx (A,) of each pair whose two problems are
     both active, a the one with the smaller id."""
-    pos = torch.full((len(part),), -1, dtype=torch.long, device=idx.device)
-    pos[idx] = torch.arange(len(idx), device=idx.device)
+    pos = np.full(len(part), -1, dtype=np.int64)
+    pos[idx] = np.arange(len(idx))
     pp = pos[part[idx]]  # the partner's position among the active problems, -1 if asleep
-    a = torch.nonzero((pp >= 0) & (idx < part[idx])).squeeze(1)
+    a = np.nonzero((pp >= 0) & (idx < part[idx]))[0]
     return a, pp[a]
 
 
-def _meets_partner(idx: Tensor, pairs: tuple[Tensor, Tensor], joined: Tensor, done: Tensor, met: np.ndarray) -> Tensor:
+def _meets_partner(idx: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], joined: np.ndarray,
+                   done: np.ndarray, met: np.ndarray) -> np.ndarray:
     """(A,) bool: active problems whose pair ends now, because the partner just reached its goal
     or the two heads joined (joined (K,) over ``pairs``; then both are marked in ``met``)."""
     a, b = pairs
-    if not bool(joined.any() or done.any()):  # most iterations: nothing to end
-        return torch.zeros_like(done)
-    ends = torch.zeros_like(done)
+    ends = np.zeros_like(done)
+    if not (joined.any() or done.any()):  # most iterations: nothing to end
+        return ends
     ends[a] = done[b]
     ends[b] = done[a]
     hit = joined & ~done[a] & ~done[b]
-    if bool(hit.any()):
+    if hit.any():
         ha, hb = a[hit], b[hit]
         ends[ha] = True
         ends[hb] = True
-        met[idx[ha].cpu().numpy()] = True
-        met[idx[hb].cpu().numpy()] = True
+        met[idx[ha]] = True
+        met[idx[hb]] = True
     return ends
 
 
@@ -538,7 +539,7 @@ def plan_by_march(
     goals,
     limit: float,
     step: StepFn,
-    init_state: Callable[[np.ndarray, np.ndarray], tuple[dict[str, Tensor], bool]],
+    init_state: Callable[[np.ndarray, np.ndarray], tuple[dict[str, np.ndarray], bool]],
     cfg: MarchConfig,
     shortcut: ShortcutConfig | None,
     rng: np.random.Generator | None = None,

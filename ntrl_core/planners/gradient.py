@@ -12,11 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, host, long_step, plan_by_march, plan_one, safe_step, step_limit
+from .common import MarchConfig, cost_tensor, host, long_step, plan_by_march, plan_one, safe_step, step_limit
 from .cost import CostToGo
 from .shortcut import ShortcutConfig
 
@@ -65,8 +64,8 @@ class GradientPlanner:
         return plan_by_march(self.name, self.robot, self.cost, starts, goals, limit, self._step,
                              lambda S, G: ({}, False), cfg.march, cfg.shortcut)
 
-    def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
-        """x, g: (A, dof); free: (A,) clearance / L -> x_new (A, dof).
+    def _step(self, xn: np.ndarray, gn_: np.ndarray, state: dict[str, np.ndarray], fr: np.ndarray) -> np.ndarray:
+        """Heads xn, goals gn_ (A, dof); free radii fr (A,) = clearance / L, float64 -> x_new (A, dof).
 
         The arithmetic runs in numpy on the host, whatever the device: on the one or two heads a
         plan steps, torch's dispatch of these ~35 small ops cost 0.3 ms a step, more than the
@@ -75,11 +74,10 @@ class GradientPlanner:
         cfg = self.cfg
         dev = cfg.march.device
         with torch.enable_grad():
-            _, gr = self.cost.time_and_grad(x)
+            _, gr = self.cost.time_and_grad(cost_tensor(xn, cfg.march))
         gr = host(gr)
         if not np.isfinite(gr).all():  # (np.nan_to_num itself costs 0.03 ms)
             gr = np.nan_to_num(gr)
-        xn, gn_, fr = host(x), host(g), host(free)
         to_goal = np.linalg.norm(gn_ - xn, axis=-1)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
         gnorm = np.linalg.norm(gr, axis=-1)
@@ -104,5 +102,5 @@ class GradientPlanner:
                 x_new = np.where(bad[:, None], x_rand, x_new)
                 bad = ~safe_step(self.robot, x_new, r, fr, m, dev) & ~long
             x_new = np.where(bad[:, None], xn, x_new)
-        return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
+        return x_new
 

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from ..robot import Robot, lipschitz_bound
 from .base import PlanResult
@@ -27,6 +26,7 @@ from .common import (
     MarchConfig,
     balls_cover,
     clearance_np,
+    cost_tensor,
     host,
     long_target,
     plan_by_march,
@@ -133,38 +133,37 @@ class MPPIPlanner:
         """starts, goals: (P, dof). time_limit: seconds for the whole batch (all advance together)."""
         cfg = self.cfg
 
-        def init(S: np.ndarray, G: np.ndarray) -> tuple[dict[str, Tensor], bool]:
+        def init(S: np.ndarray, G: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
             return {"mean": self._init_mean(S, G)}, cfg.grad_init
 
         limit = cfg.time_limit if time_limit is None else time_limit
         return plan_by_march(self.name, self.robot, self.cost, starts, goals, limit, self._step, init,
                              cfg.march, cfg.shortcut, np.random.default_rng(cfg.seed))
 
-    def _init_mean(self, S: np.ndarray, G: np.ndarray) -> Tensor:
+    def _init_mean(self, S: np.ndarray, G: np.ndarray) -> np.ndarray:
         """S, G: (A, dof) -> initial mean actions (A, H, dof): zeros, or min_step along -grad T."""
         cfg = self.cfg
-        dt, dev = cfg.march.dtype, cfg.march.device
-        mean = torch.zeros((len(S), cfg.horizon, self.robot.dof), dtype=dt, device=dev)
+        mean = np.zeros((len(S), cfg.horizon, self.robot.dof))
         if cfg.grad_init:
-            self.cost.set_goals(torch.as_tensor(G, dtype=dt, device=dev))
+            self.cost.set_goals(cost_tensor(G, cfg.march))
             with torch.enable_grad():
-                _, gr = self.cost.time_and_grad(torch.as_tensor(S, dtype=dt, device=dev))
-            gr = torch.nan_to_num(gr.detach())
-            mean[:] = (-gr / gr.norm(dim=-1, keepdim=True).clamp_min(1e-12) * cfg.min_step)[:, None, :]
+                _, gr = self.cost.time_and_grad(cost_tensor(S, cfg.march))
+            gr = np.nan_to_num(host(gr))
+            mean[:] = (-gr / np.maximum(np.linalg.norm(gr, axis=-1, keepdims=True), 1e-12) * cfg.min_step)[:, None, :]
         return mean
 
-    def _step(self, x: Tensor, g: Tensor, state: dict[str, Tensor], free: Tensor) -> Tensor:
-        """One MPPI iteration for A active problems. x, g: (A, dof); state["mean"]: (A, H, dof).
+    def _step(self, xn: np.ndarray, gn: np.ndarray, state: dict[str, np.ndarray], fr: np.ndarray) -> np.ndarray:
+        """One MPPI iteration for A active problems: heads xn, goals gn (A, dof), free radii fr
+        (A,), state["mean"] (A, H, dof), float64 -> the heads' next states (A, dof).
 
         The rollouts' arithmetic runs in numpy on the host (a plan's one or two heads make
         arrays of a few hundred numbers, where torch's per-op dispatch costs more than the
-        arithmetic, docs/RESULTS.md 2h); the cost-to-go sees tensors.
+        arithmetic, docs/RESULTS.md 2h); the cost-to-go sees tensors (or numpy, time_np).
         """
         cfg = self.cfg
-        mean = host(state["mean"])
+        mean = state["mean"]
         A, H, dof = mean.shape
         K = cfg.samples
-        xn, gn, fr = host(x), host(g), host(free)
         to_goal = np.linalg.norm(gn - xn, axis=-1)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)  # (A,)
         rr = r[:, None, None, None]
@@ -185,7 +184,7 @@ class MPPIPlanner:
         time_np = getattr(self.cost, "time_np", None)  # the cost in numpy, where it has one
         T = None if time_np is None else time_np(ends)
         if T is None:
-            T = host(self.cost.time(torch.from_numpy(ends).to(device=x.device, dtype=x.dtype)))
+            T = host(self.cost.time(cost_tensor(ends, cfg.march)))
         T = T.reshape(A, K, len(at))
         if not np.isfinite(T).all():  # (np.nan_to_num itself costs 0.03-0.04 ms)
             T = np.nan_to_num(T, nan=1e6, posinf=1e6)
@@ -204,8 +203,8 @@ class MPPIPlanner:
         x_new = self._certified(xn, xn + u0, u0, np.linalg.norm(u0, axis=-1), fr, to_goal, r,
                                 (U[:, :, 0], c[:, :, 0], cost))
         shifted = np.concatenate([new_mean[:, 1:], new_mean[:, -1:]], axis=1)  # receding horizon
-        state["mean"] = torch.from_numpy(shifted).to(device=state["mean"].device, dtype=state["mean"].dtype)
-        return torch.from_numpy(x_new).to(device=x.device, dtype=x.dtype)
+        state["mean"] = shifted
+        return x_new
 
     def _certified(self, x: np.ndarray, x_new: np.ndarray, u0: np.ndarray, step: np.ndarray, free: np.ndarray,
                    to_goal: np.ndarray, r: np.ndarray,
