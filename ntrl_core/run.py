@@ -140,20 +140,26 @@ def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:
         raise ValueError(f"unknown planner {name!r}; choose from {', '.join(PLANNERS)}")
     if name in ("mppi", "gradient", "fallback") and cost is None:
         raise ValueError(f"planner {name!r} needs a trained field")
-    if name == "mppi":
-        from .planners.mppi import MPPIPlanner
+    if name in ("mppi", "gradient", "fallback"):
+        from .planners.common import MarchConfig
 
-        return MPPIPlanner(robot, cost)
-    if name == "gradient":
-        from .planners.gradient import GradientPlanner
+        # the tensors a field planner hands its cost live where the field does (a run loaded
+        # on a GPU plans there; its loop and steps stay on the host)
+        march = MarchConfig(device=getattr(cost, "device", "cpu"))
+    if name in ("mppi", "fallback"):
+        from .planners.mppi import MPPIConfig, MPPIPlanner
 
-        return GradientPlanner(robot, cost)
-    if name == "fallback":
+        mppi = MPPIPlanner(robot, cost, MPPIConfig(march=march))
+        if name == "mppi":
+            return mppi
         from .baselines.ompl_planners import OMPLPlanner
         from .planners.fallback import FallbackPlanner
-        from .planners.mppi import MPPIPlanner
 
-        return FallbackPlanner(MPPIPlanner(robot, cost), OMPLPlanner(robot, "rrtconnect"))
+        return FallbackPlanner(mppi, OMPLPlanner(robot, "rrtconnect"))
+    if name == "gradient":
+        from .planners.gradient import GradientConfig, GradientPlanner
+
+        return GradientPlanner(robot, cost, GradientConfig(march=march))
     if name in ("rrtconnect", "prm"):
         from .baselines.ompl_planners import OMPLPlanner
 

@@ -288,6 +288,7 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     m = TimeField(2, ModelConfig(**SMALL))
     cost = FieldCostToGo(m)
     numpy_off = FieldCostToGo(m, numpy_max=0)
+    assert cost.device == "cpu"  # where its weights are: the planners send their queries there
     assert cost._np is not None and numpy_off._np is None
     calls = []
     inner_tg, inner_emb = cost._np.time_and_grad, cost._np.embed

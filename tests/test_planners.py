@@ -849,3 +849,19 @@ def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
     assert rescued.sum() > 10 and (out2[held & ~rescued] == x[held & ~rescued]).all()
     best = np.where(covered, cost, np.inf).argmin(axis=1)
     np.testing.assert_array_equal(out2[rescued], (x + U1[np.arange(len(x)), best])[rescued])
+
+
+def test_field_planners_hand_their_tensors_to_the_costs_device() -> None:
+    """A field on a GPU gets its queries there (the march itself stays on the host); a cost
+    that names no device gets CPU tensors."""
+    from ntrl_core.run import make_planner
+
+    class OnDevice(EuclideanCostToGo):
+        device = "cuda:1"
+
+    rob = free_robot()
+    for name in ("mppi", "gradient", "fallback"):
+        pl = make_planner(name, rob, None, OnDevice(2))
+        assert (pl.primary if name == "fallback" else pl).cfg.march.device == "cuda:1"
+    assert make_planner("mppi", rob, None, EuclideanCostToGo(2)).cfg.march.device == "cpu"
+    assert make_planner("gradient", rob, None, EuclideanCostToGo(2)).cfg.march.device == "cpu"

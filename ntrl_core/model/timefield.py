@@ -217,6 +217,8 @@ class FieldCostToGo:
         numpy copy of the model (model/numpy_field.py), where one exists; 0: never."""
         self.model = model.eval()
         self.dof = model.dof
+        #: where the model's weights are: planners hand their tensors over there
+        self.device = str(next(model.parameters()).device)
         self.ctx = ctx
         self.embed = embed or model.embed
         self.floor = float(floor)
