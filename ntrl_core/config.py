@@ -240,6 +240,12 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # 0.07); the term's pull across narrow corridors costs more than it aligns there
         # (docs/RESULTS.md 3x). 3D kinds keep 1e-3 (not measured)
         cfg.loss.w_normal = 2e-4
+        # L_E's weight eased from 0.01 to 0.003 along the cosine: lower on maze_a (three seeds,
+        # 1.21 against 1.32 %) and maze_b (1.15 against 1.17), level on maze_c (1.40 against
+        # 1.38); 0.04 points lower over eight paired runs. Late in training the anchors and the
+        # TD term carry T across a maze's corridors, and the Eikonal term's pull matters less
+        # (to zero it cost maze_c 0.1, docs/RESULTS.md 3w; 3y)
+        cfg.loss.w_eikonal_end = 3e-3
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)
         cfg.samples.n_pairs = 1_000_000

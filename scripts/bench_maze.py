@@ -31,7 +31,9 @@ from ntrl_core.scene.io import load_scene  # noqa: E402
 from ntrl_core.speed import SpeedField  # noqa: E402
 from ntrl_core.train import train  # noqa: E402
 
-OFF = {"td": False, "normal": False, "causality": False}
+#: NTFields' own loss: ours' other terms off, and L_E at its constant weight (the mazes ease
+#: ours' since docs/RESULTS.md 3y; NTF and P-NTF stay as measured before)
+OFF = {"td": False, "normal": False, "causality": False, "w_eikonal_end": None}
 VARIANTS: dict[str, dict] = {
     "ours": {},
     "-L_E": {"loss": {"eikonal": False}},
@@ -50,6 +52,8 @@ VARIANTS: dict[str, dict] = {
     # default since docs/RESULTS.md 3x, where "ours w_N=1e-3" is the demo's weight instead
     "ours w_N/5": {"loss": {"w_normal": 2e-4}},
     "ours w_N=1e-3": {"loss": {"w_normal": 1e-3}},
+    # the mazes' L_E weight eases from 0.01 to 0.003 since docs/RESULTS.md 3y; this keeps it at 0.01
+    "ours w_E const": {"loss": {"w_eikonal_end": None}},
     # not in the paper: ours with T = |q_s - q_g| + D (learns open 3D space faster, RESULTS 3b)
     "ours +prior": {"model": {"euclidean_prior": True}},
     # not in the paper: ours with a TD step 2.5x the paper's (information travels further per step)

@@ -293,13 +293,18 @@ def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal()
     assert float(logs["normal"]) > 1.0
 
 
-def test_mazes_weigh_the_normal_term_at_a_fifth_and_a_config_can_restore_it():
+def test_mazes_weigh_the_normal_term_at_a_fifth_ease_the_eikonal_one_and_a_config_can_restore_them():
     from ntrl_core.config import defaults_for_kind
 
-    assert defaults_for_kind("maze", 2).loss.w_normal == 2e-4
-    assert defaults_for_kind("indoor", 3).loss.w_normal == defaults_for_kind("c3d", 3).loss.w_normal == 1e-3
-    restored = RunConfig.from_dict({"loss": {"w_normal": 1e-3}}, base=defaults_for_kind("maze", 2))
-    assert restored.loss.w_normal == 1e-3 and restored.model.sharpness == 30.0  # the rest stays
+    maze = defaults_for_kind("maze", 2)
+    assert maze.loss.w_normal == 2e-4
+    assert (maze.loss.w_eikonal, maze.loss.w_eikonal_end) == (0.01, 3e-3)  # along the cosine (3y)
+    for kind in ("indoor", "c3d"):
+        other = defaults_for_kind(kind, 3).loss
+        assert other.w_normal == 1e-3 and other.w_eikonal_end is None
+    restored = RunConfig.from_dict({"loss": {"w_normal": 1e-3, "w_eikonal_end": None}}, base=maze)
+    assert restored.loss.w_normal == 1e-3 and restored.loss.w_eikonal_end is None
+    assert restored.model.sharpness == 30.0  # the rest stays
 
 
 def test_causality_weight_downweights_long_pairs():
