@@ -143,8 +143,8 @@ def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:
     if name in ("mppi", "gradient", "fallback"):
         from .planners.common import MarchConfig
 
-        # the tensors a field planner hands its cost live where the field does (a run loaded
-        # on a GPU plans there; its loop and steps stay on the host)
+        # the tensors a field planner hands its cost go where the field's weights are (a run
+        # loaded on a GPU gets its queries there; the loop and the steps stay on the host)
         march = MarchConfig(device=getattr(cost, "device", "cpu"))
     if name in ("mppi", "fallback"):
         from .planners.mppi import MPPIConfig, MPPIPlanner

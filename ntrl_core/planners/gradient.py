@@ -64,8 +64,8 @@ class GradientPlanner:
         return plan_by_march(self.name, self.robot, self.cost, starts, goals, limit, self._step,
                              lambda S, G: ({}, False), cfg.march, cfg.shortcut)
 
-    def _step(self, xn: np.ndarray, gn_: np.ndarray, state: dict[str, np.ndarray], fr: np.ndarray) -> np.ndarray:
-        """Heads xn, goals gn_ (A, dof); free radii fr (A,) = clearance / L, float64 -> x_new (A, dof).
+    def _step(self, xn: np.ndarray, gn: np.ndarray, state: dict[str, np.ndarray], fr: np.ndarray) -> np.ndarray:
+        """Heads xn, goals gn (A, dof); free radii fr (A,) = clearance / L, float64 -> x_new (A, dof).
 
         The arithmetic runs in numpy on the host, whatever the device: on the one or two heads a
         plan steps, torch's dispatch of these ~35 small ops cost 0.3 ms a step, more than the
@@ -78,7 +78,7 @@ class GradientPlanner:
         gr = host(gr)
         if not np.isfinite(gr).all():  # (np.nan_to_num itself costs 0.03 ms)
             gr = np.nan_to_num(gr)
-        to_goal = np.linalg.norm(gn_ - xn, axis=-1)
+        to_goal = np.linalg.norm(gn - xn, axis=-1)
         r = step_limit(fr, cfg.step_gain, cfg.min_step, cfg.max_step, to_goal)
         gnorm = np.linalg.norm(gr, axis=-1)
         u = -gr / np.maximum(gnorm, 1e-12)[:, None]
