@@ -852,16 +852,44 @@ def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
 
 
 def test_field_planners_hand_their_tensors_to_the_costs_device() -> None:
-    """A field on a GPU gets its queries there (the march itself stays on the host); a cost
-    that names no device gets CPU tensors."""
+    """A field elsewhere than the CPU gets every query there (the march itself stays on the
+    host): a cost on torch's "meta" device (shapes, no data) records the device of each tensor
+    it is handed and answers on the host. A cost that names no device gets CPU tensors."""
     from ntrl_core.run import make_planner
 
-    class OnDevice(EuclideanCostToGo):
-        device = "cuda:1"
+    class OnMeta:
+        dof, device = 2, "meta"
+
+        def __init__(self) -> None:
+            self.seen: set[str] = set()
+
+        def _note(self, t: torch.Tensor) -> tuple[int, ...]:
+            self.seen.add(t.device.type)
+            return tuple(t.shape)
+
+        def set_goals(self, goals):
+            self._note(goals)
+
+        def keep_goals(self, keep):
+            self._note(keep)
+
+        def time(self, x):
+            return torch.ones(self._note(x)[:-1])  # flat: the planners wander, that is all
+
+        def time_and_grad(self, x):
+            p, d = self._note(x)
+            return torch.ones(p), torch.ones(p, d)
 
     rob = free_robot()
+    S, G = np.array([[-0.4, 0.0], [0.0, -0.4]]), np.array([[0.4, 0.0], [0.0, 0.4]])
     for name in ("mppi", "gradient", "fallback"):
-        pl = make_planner(name, rob, None, OnDevice(2))
-        assert (pl.primary if name == "fallback" else pl).cfg.march.device == "cuda:1"
+        cost = OnMeta()
+        pl = make_planner(name, rob, None, cost)
+        inner = pl.primary if name == "fallback" else pl
+        assert inner.cfg.march.device == "meta"
+        inner.cfg.march = no_join(inner.cfg.march)  # so that it steps (and queries) before it joins
+        inner.cfg.march.max_iters = 5
+        inner.plan_batch(S, G, time_limit=2.0)
+        assert cost.seen == {"meta"}, (name, cost.seen)
     assert make_planner("mppi", rob, None, EuclideanCostToGo(2)).cfg.march.device == "cpu"
     assert make_planner("gradient", rob, None, EuclideanCostToGo(2)).cfg.march.device == "cpu"
