@@ -88,6 +88,10 @@ class TrainConfig:
     #: returned; with eval_every, the trained weights' own error is logged beside it as
     #: raw_rel_error, and their last state is kept in checkpoint_raw.pt
     ema_decay: float = 0.0
+    #: keep the trained weights of the last N epochs (after each epoch's rollback decision) as
+    #: RUN/snapshots/eNNNN.pt, so that other averages of them can be scored after the run
+    #: (scripts/diag_weight_average.py); ~1 MB each for a point robot's field. 0 = none
+    snapshots: int = 0
 
 
 @dataclass
@@ -189,6 +193,8 @@ class RunConfig:
                               f"{t.priority!r}, {t.priority_uniform!r}")
         if not (isinstance(t.ema_decay, (int, float)) and 0 <= t.ema_decay < 1):
             raise ConfigError(f"train.ema_decay must be in [0, 1) (0 = off); got {t.ema_decay!r}")
+        if not (isinstance(t.snapshots, int) and t.snapshots >= 0):
+            raise ConfigError(f"train.snapshots must be an integer >= 0 (0 = none); got {t.snapshots!r}")
         if t.wall_speed_start is not None and not (0 < t.wall_speed_start <= 1 and 0 < t.wall_speed_until <= 1):
             raise ConfigError(f"train.wall_speed_start must be in (0, 1] (or null) and train.wall_speed_until "
                               f"in (0, 1]; got {t.wall_speed_start!r}, {t.wall_speed_until!r}")

@@ -151,7 +151,8 @@ def train(
     log.jsonl as it goes. ``evaluator(model)`` -> {"rel_error": ...} runs every eval_every epochs.
     With train.ema_decay > 0 the model evaluated, checkpointed and returned is the weights'
     moving average; the trained weights' own evaluation is logged with keys prefixed raw_, and
-    their last state is written to checkpoint_raw.pt.
+    their last state is written to checkpoint_raw.pt. With train.snapshots N (and out_dir) the
+    trained weights of each of the last N epochs go to snapshots/eNNNN.pt.
     ``speed``: each scene's S* (loss.td_cost "path" evaluates it along the TD steps); None: built
     from cfg.speed and the robot's scene kind.
     cfg.roadmap.nodes > 0: each step also fits T to anchors from each scene's roadmap (roadmap.py;
@@ -288,6 +289,10 @@ def train(
             prev_loss = epoch_loss
             if ema is not None:  # once an epoch, after the rollback: a spike is never averaged in
                 ema.update_parameters(model)
+            if out and tc.snapshots and epoch > tc.epochs - tc.snapshots:
+                (out / "snapshots").mkdir(exist_ok=True)
+                torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()},
+                           out / "snapshots" / f"e{epoch:04d}.pt")
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    **({"lambda_c": round(lam, 6)} if cfg.loss.lambda_c_end is not None else {}),

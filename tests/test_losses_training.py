@@ -910,3 +910,35 @@ def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path
     with pytest.raises(ConfigError, match="ema_decay"):
         cfg.train.ema_decay = 1.0
         train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
+
+
+def test_snapshots_keep_the_trained_weights_of_the_last_epochs(tmp_path):
+    """train.snapshots N: RUN/snapshots/eNNNN.pt for the last N epochs, each the trained (not
+    the averaged) weights of that epoch as the evaluator saw them; none without it, and a bad
+    value is refused."""
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 64, 2
+    cfg.train.eval_every, cfg.train.ema_decay, cfg.train.snapshots = 1, 0.5, 3
+    b = _free_batch()
+    batch = Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
+    seen = []
+
+    def evaluator(m):
+        seen.append({k: v.detach().clone() for k, v in m.state_dict().items()})
+        return {"rel_error": 1.0}
+
+    train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, tmp_path / "run", evaluator=evaluator, progress=False)
+    files = sorted((tmp_path / "run" / "snapshots").glob("*.pt"))
+    assert [f.name for f in files] == ["e0003.pt", "e0004.pt", "e0005.pt"]
+    raw = seen[0::2]  # the trained weights of each epoch (the average follows each)
+    w = "trunk.out.weight"
+    for f, epoch in zip(files, (3, 4, 5), strict=True):
+        assert torch.equal(torch.load(f, weights_only=True)[w], raw[epoch - 1][w])
+    assert not torch.equal(raw[2][w], raw[4][w])
+    cfg.train.snapshots = 0
+    train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, tmp_path / "plain", progress=False)
+    assert not (tmp_path / "plain" / "snapshots").exists()
+    with pytest.raises(ConfigError, match="snapshots"):
+        cfg.train.snapshots = -1
+        train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
