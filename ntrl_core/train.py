@@ -119,9 +119,9 @@ class PairDraw:
             self.score[idx.cpu()] = rel.nan_to_num(nan=1.0, posinf=1e3).clamp(1e-6, 1e3)
 
 
-def _ema_avg(decay: float) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
-    """The moving average's update after n earlier ones: decay, warmed up as min(decay,
-    (1 + n) / (10 + n)), so that a run of a few tens of epochs does not average in its first,
+def ema_avg_fn(decay: float) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """train.ema_decay's update of the average after n earlier ones (n = epoch - 1): decay,
+    warmed up as min(decay, (1 + n) / (10 + n)), so that a run of a few tens of epochs does not average in its first,
     far worse weights (a 20-epoch run remembers about its last three)."""
 
     def avg(averaged: torch.Tensor, current: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
@@ -180,7 +180,7 @@ def train(
     model = (model or TimeField(robots[0].dof, cfg.model)).to(device)
     opt = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=tc.lr)
     # parameters only: the buffers (Fourier matrix, grid corners) never change, and are copied
-    ema = AveragedModel(model, avg_fn=_ema_avg(tc.ema_decay)) if tc.ema_decay else None
+    ema = AveragedModel(model, avg_fn=ema_avg_fn(tc.ema_decay)) if tc.ema_decay else None
     kept = model if ema is None else ema.module  # what is evaluated, saved and returned
     bounds = [(torch.as_tensor(r.lower, dtype=torch.float32, device=device),
                torch.as_tensor(r.upper, dtype=torch.float32, device=device)) for r in robots]

@@ -4,8 +4,10 @@ A run trained with `train: {snapshots: N}` keeps its trained weights of the last
 RUN/snapshots/. This scores, with the evaluation training uses (`fmm_error`: the field on a grid
 against fast marching on a finer one, over default_eval_goals), the last snapshot itself,
 uniform means of the last n snapshots (--tails) and moving averages with each decay d
-(--decays), run over all N snapshots from the first (no warm-up: with N = 100 the first one
-weighs d^99 in the end, negligible for d <= 0.95). One run of training thus answers which
+(--decays) run over all N snapshots from the first, with train.ema_decay's warm-up for each
+snapshot's epoch (what `train: {ema_decay: d}` would have kept; with N = 100 the average of
+the epochs before the first weighs ~d^100 in the end, 0.6 % at d = 0.95) or, with
+--constant, at d throughout. One run of training thus answers which
 average its field would best have been saved as (docs/RESULTS.md 3z).
 
     python scripts/diag_weight_average.py RUN [RUN ...] --json OUT.json
@@ -26,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from ntrl_core.evaluate import default_eval_goals, fmm_error  # noqa: E402
 from ntrl_core.run import Run  # noqa: E402
 from ntrl_core.samples import geometry_fingerprint  # noqa: E402
+from ntrl_core.train import ema_avg_fn  # noqa: E402
 
 State = dict[str, torch.Tensor]
 
@@ -37,14 +40,20 @@ def tail_mean(states: list[State], n: int) -> State:
             for k, v in last[-1].items()}
 
 
-def moving_average(states: list[State], decay: float) -> State:
-    """avg <- decay * avg + (1 - decay) * state over the states in order, from the first
-    (integer buffers: the last state's)."""
+def moving_average(states: list[State], decay: float, first_epoch: int | None = None) -> State:
+    """avg <- d * avg + (1 - d) * state over the states in order, starting at the first
+    (integer buffers: the last state's). d = decay; with first_epoch (the first state's epoch),
+    d follows train.ema_decay's warm-up for each state's epoch, as training would have averaged
+    them (the average of the epochs before the first stands in as the first state itself)."""
+    update = ema_avg_fn(decay) if first_epoch is not None else None
     avg = {k: v.clone() if v.is_floating_point() else states[-1][k] for k, v in states[0].items()}
-    for s in states[1:]:
+    for i, s in enumerate(states[1:], start=1):
         for k, v in s.items():
             if v.is_floating_point():
-                avg[k] = decay * avg[k] + (1.0 - decay) * v
+                if update is None:
+                    avg[k] = decay * avg[k] + (1.0 - decay) * v
+                else:  # the update of epoch first_epoch + i follows first_epoch + i - 1 others
+                    avg[k] = update(avg[k], v, torch.tensor(first_epoch + i - 1))
     return avg
 
 
@@ -56,6 +65,7 @@ def main() -> int:
     ap.add_argument("--ref-grid", type=int, default=1024)
     ap.add_argument("--tails", type=int, nargs="*", default=[10, 20, 30, 40, 50, 75, 100])
     ap.add_argument("--decays", type=float, nargs="*", default=[0.9, 0.95, 0.97])
+    ap.add_argument("--constant", action="store_true", help="moving averages at the decay throughout, no warm-up")
     ap.add_argument("--json")
     a = ap.parse_args()
     rows, refs_by_pde = [], {}  # fast marching, solved once per geometry and speed
@@ -66,11 +76,12 @@ def main() -> int:
             print(f"{rd}: no snapshots (train it with train.snapshots > 0)", file=sys.stderr)
             return 2
         states = [torch.load(p, weights_only=True) for p in paths]
+        first = int(paths[0].stem[1:])
         goals = default_eval_goals(run.robot, a.goals)
         refs = refs_by_pde.setdefault((geometry_fingerprint(run.robot), repr(asdict(run.speed.cfg))), {})
         averages = {"last": states[-1], **{f"tail{n}": tail_mean(states, n) for n in a.tails if n <= len(states)},
-                    **{f"ema{d}": moving_average(states, d) for d in a.decays}}
-        row = {"run": rd, "snapshots": len(states), "first_epoch": int(paths[0].stem[1:])}
+                    **{f"ema{d}": moving_average(states, d, None if a.constant else first) for d in a.decays}}
+        row = {"run": rd, "snapshots": len(states), "first_epoch": first}
         for name, state in averages.items():
             run.model.load_state_dict(state)
             run.model.eval()
@@ -81,6 +92,7 @@ def main() -> int:
                                     if isinstance(v, dict)))
     if a.json:
         Path(a.json).write_text(json.dumps({"runs": rows, "goals": a.goals, "grid": a.grid, "ref_grid": a.ref_grid,
+                                            "warm_up": not a.constant,
                                             "machine": platform.platform(),
                                             "date": time.strftime("%Y-%m-%d %H:%M")}, indent=1))
     return 0
