@@ -252,6 +252,11 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # TD term carry T across a maze's corridors, and the Eikonal term's pull matters less
         # (to zero it cost maze_c 0.1, docs/RESULTS.md 3w; 3y)
         cfg.loss.w_eikonal_end = 3e-3
+        # a longer weight average: scored after the run on the last 100 epochs' weights
+        # (train.snapshots), 0.97 ends 0.03-0.05 points below 0.9 on every maze run measured and
+        # at or below 0.95; 0.98 is worse on maze_c (docs/RESULTS.md 3z). NTF gains nothing
+        # from it (bench_maze keeps 0.9 for NTF and P-NTF)
+        cfg.train.ema_decay = 0.97
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)
         cfg.samples.n_pairs = 1_000_000

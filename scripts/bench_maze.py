@@ -34,6 +34,9 @@ from ntrl_core.train import train  # noqa: E402
 #: NTFields' own loss: ours' other terms off, and L_E at its constant weight (the mazes ease
 #: ours' since docs/RESULTS.md 3y; NTF and P-NTF stay as measured before)
 OFF = {"td": False, "normal": False, "causality": False, "w_eikonal_end": None}
+#: NTF's best weight average: longer ones cost it 0.01-0.07 points on maze_c, where ours
+#: gains from 0.97, the mazes' default since docs/RESULTS.md 3z
+NTF_EMA = {"ema_decay": 0.9}
 VARIANTS: dict[str, dict] = {
     "ours": {},
     "-L_E": {"loss": {"eikonal": False}},
@@ -45,8 +48,8 @@ VARIANTS: dict[str, dict] = {
     "MRN": {"model": {"metric": "mrn"}},
     "DN": {"model": {"metric": "deepnorm"}},
     "Euclidean": {"model": {"metric": "euclidean"}},
-    "NTF": {"model": {"kind": "ntf"}, "loss": OFF},
-    "P-NTF": {"model": {"kind": "ntf"}, "loss": {**OFF, "viscosity": 1e-3}},
+    "NTF": {"model": {"kind": "ntf"}, "loss": OFF, "train": NTF_EMA},
+    "P-NTF": {"model": {"kind": "ntf"}, "loss": {**OFF, "viscosity": 1e-3}, "train": NTF_EMA},
     # not in the paper: ours with the arms' smaller L_N weight (narrow corridors, where the
     # normal points across the corridor and the optimal direction runs along it); the mazes'
     # default since docs/RESULTS.md 3x, where "ours w_N=1e-3" is the demo's weight instead
@@ -54,6 +57,8 @@ VARIANTS: dict[str, dict] = {
     "ours w_N=1e-3": {"loss": {"w_normal": 1e-3}},
     # the mazes' L_E weight eases from 0.01 to 0.003 since docs/RESULTS.md 3y; this keeps it at 0.01
     "ours w_E const": {"loss": {"w_eikonal_end": None}},
+    # the mazes' weight average is 0.97 since docs/RESULTS.md 3z; this keeps 0.9's
+    "ours ema 0.9": {"train": {"ema_decay": 0.9}},
     # not in the paper: ours with T = |q_s - q_g| + D (learns open 3D space faster, RESULTS 3b)
     "ours +prior": {"model": {"euclidean_prior": True}},
     # not in the paper: ours with a TD step 2.5x the paper's (information travels further per step)

@@ -293,7 +293,7 @@ def test_normal_loss_vanishes_when_motion_leaves_the_obstacle_along_its_normal()
     assert float(logs["normal"]) > 1.0
 
 
-def test_mazes_weigh_the_normal_term_at_a_fifth_ease_the_eikonal_one_and_a_config_can_restore_them():
+def test_mazes_weigh_the_normal_term_at_a_fifth_ease_the_eikonal_one_average_longer_and_a_config_can_restore_them():
     from ntrl_core.config import defaults_for_kind
 
     maze = defaults_for_kind("maze", 2)
@@ -305,6 +305,7 @@ def test_mazes_weigh_the_normal_term_at_a_fifth_ease_the_eikonal_one_and_a_confi
     restored = RunConfig.from_dict({"loss": {"w_normal": 1e-3, "w_eikonal_end": None}}, base=maze)
     assert restored.loss.w_normal == 1e-3 and restored.loss.w_eikonal_end is None
     assert restored.model.sharpness == 30.0  # the rest stays
+    assert maze.train.ema_decay == 0.97 and defaults_for_kind("c3d", 3).train.ema_decay == 0.9  # 3z
 
 
 def test_causality_weight_downweights_long_pairs():
