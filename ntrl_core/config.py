@@ -253,9 +253,9 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # (to zero it cost maze_c 0.1, docs/RESULTS.md 3w; 3y)
         cfg.loss.w_eikonal_end = 3e-3
         # a longer weight average: scored after the run on the last 100 epochs' weights
-        # (train.snapshots), 0.97 ends 0.03-0.05 points below 0.9 on every maze run measured and
-        # at or below 0.95; 0.98 is worse on maze_c (docs/RESULTS.md 3z). NTF gains nothing
-        # from it (bench_maze keeps 0.9 for NTF and P-NTF)
+        # (train.snapshots), 0.97 ends 0.03-0.05 points below 0.9 on each of seven maze runs and
+        # at or below 0.95; a constant 0.98 is worse on maze_c (docs/RESULTS.md 3z). Until
+        # epoch 291 the warm-up holds it lower. NTF loses from it (bench_maze keeps 0.9 there)
         cfg.train.ema_decay = 0.97
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)

@@ -121,8 +121,8 @@ class PairDraw:
 
 def ema_avg_fn(decay: float) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
     """train.ema_decay's update of the average after n earlier ones (n = epoch - 1): decay,
-    warmed up as min(decay, (1 + n) / (10 + n)), so that a run of a few tens of epochs does not average in its first,
-    far worse weights (a 20-epoch run remembers about its last three)."""
+    warmed up as min(decay, (1 + n) / (10 + n)), so that a run of a few tens of epochs does not
+    average in its first, far worse weights (a 20-epoch run remembers about its last three)."""
 
     def avg(averaged: torch.Tensor, current: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         d = min(decay, (1.0 + float(n)) / (10.0 + float(n)))
