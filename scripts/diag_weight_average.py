@@ -1,8 +1,9 @@
 """Diagnostic: score other averages of a run's trained weights against fast marching.
 
 A run trained with `train: {snapshots: N}` keeps its trained weights of the last N epochs under
-RUN/snapshots/. This scores, with the evaluation training uses (`fmm_error`: the field on a grid
-against fast marching on a finer one, over default_eval_goals), the last snapshot itself,
+RUN/snapshots/. This scores, with the evaluation the run trained with (`fmm_error` at its
+train.eval_grid against fast marching at eval_ref_grid, over eval_goals of default_eval_goals;
+--grid, --ref-grid, --goals override them), the last snapshot itself,
 uniform means of the last n snapshots (--tails) and moving averages with each decay d
 (--decays) run over all N snapshots from the first, with train.ema_decay's warm-up for each
 snapshot's epoch (what `train: {ema_decay: d}` would have kept; with N = 100 the average of
@@ -45,24 +46,25 @@ def moving_average(states: list[State], decay: float, first_epoch: int | None = 
     (integer buffers: the last state's). d = decay; with first_epoch (the first state's epoch),
     d follows train.ema_decay's warm-up for each state's epoch, as training would have averaged
     them (the average of the epochs before the first stands in as the first state itself)."""
-    update = ema_avg_fn(decay) if first_epoch is not None else None
+    if first_epoch is None:
+        def update(a: torch.Tensor, v: torch.Tensor, n: int) -> torch.Tensor:
+            return decay * a + (1.0 - decay) * v
+    else:
+        update = ema_avg_fn(decay)
     avg = {k: v.clone() if v.is_floating_point() else states[-1][k] for k, v in states[0].items()}
     for i, s in enumerate(states[1:], start=1):
-        for k, v in s.items():
-            if v.is_floating_point():
-                if update is None:
-                    avg[k] = decay * avg[k] + (1.0 - decay) * v
-                else:  # the update of epoch first_epoch + i follows first_epoch + i - 1 others
-                    avg[k] = update(avg[k], v, torch.tensor(first_epoch + i - 1))
+        n = (first_epoch or 0) + i - 1  # the update of epoch first_epoch + i follows that many others
+        avg = {k: update(avg[k], v, n) if v.is_floating_point() else avg[k] for k, v in s.items()}
     return avg
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+")
-    ap.add_argument("--goals", type=int, default=10)
-    ap.add_argument("--grid", type=int, default=128)
-    ap.add_argument("--ref-grid", type=int, default=1024)
+    # None: each run's own train.eval_goals / eval_grid / eval_ref_grid, the evaluation it trained with
+    ap.add_argument("--goals", type=int)
+    ap.add_argument("--grid", type=int)
+    ap.add_argument("--ref-grid", type=int)
     ap.add_argument("--tails", type=int, nargs="*", default=[10, 20, 30, 40, 50, 75, 100])
     ap.add_argument("--decays", type=float, nargs="*", default=[0.9, 0.95, 0.97])
     ap.add_argument("--constant", action="store_true", help="moving averages at the decay throughout, no warm-up")
@@ -77,21 +79,25 @@ def main() -> int:
             return 2
         states = [torch.load(p, weights_only=True) for p in paths]
         first = int(paths[0].stem[1:])
-        goals = default_eval_goals(run.robot, a.goals)
+        tc = run.config.train
+        n_goals, grid = a.goals or tc.eval_goals, a.grid or tc.eval_grid
+        ref_grid = a.ref_grid or tc.eval_ref_grid
+        goals = default_eval_goals(run.robot, n_goals)
         refs = refs_by_pde.setdefault((geometry_fingerprint(run.robot), repr(asdict(run.speed.cfg))), {})
         averages = {"last": states[-1], **{f"tail{n}": tail_mean(states, n) for n in a.tails if n <= len(states)},
                     **{f"ema{d}": moving_average(states, d, None if a.constant else first) for d in a.decays}}
-        row = {"run": rd, "snapshots": len(states), "first_epoch": first}
+        row = {"run": rd, "snapshots": len(states), "first_epoch": first, "goals": n_goals, "grid": grid,
+               "ref_grid": ref_grid}
         for name, state in averages.items():
             run.model.load_state_dict(state)
             run.model.eval()
-            e = fmm_error(run.model, run.robot, run.speed, goals, a.grid, ref_grid=a.ref_grid, refs=refs)
+            e = fmm_error(run.model, run.robot, run.speed, goals, grid, ref_grid=ref_grid, refs=refs)
             row[name] = {"rel_error": e["rel_error"], "spurious_minima": e["spurious_minima"]}
         rows.append(row)
         print(rd + ": " + ", ".join(f"{k} {100 * v['rel_error']:.3f} %" for k, v in row.items()
                                     if isinstance(v, dict)))
     if a.json:
-        Path(a.json).write_text(json.dumps({"runs": rows, "goals": a.goals, "grid": a.grid, "ref_grid": a.ref_grid,
+        Path(a.json).write_text(json.dumps({"runs": rows,
                                             "warm_up": not a.constant,
                                             "machine": platform.platform(),
                                             "date": time.strftime("%Y-%m-%d %H:%M")}, indent=1))
