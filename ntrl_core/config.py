@@ -161,6 +161,9 @@ class RunConfig:
         if not (lc.w_eikonal >= 0 and (lc.w_eikonal_end is None or lc.w_eikonal_end >= 0)):
             raise ConfigError(f"loss.w_eikonal and loss.w_eikonal_end must be >= 0 (w_eikonal_end may be null); "
                               f"got {lc.w_eikonal!r}, {lc.w_eikonal_end!r}")
+        if not (lc.w_normal >= 0 and (lc.w_normal_end is None or lc.w_normal_end >= 0)):
+            raise ConfigError(f"loss.w_normal and loss.w_normal_end must be >= 0 (w_normal_end may be null); "
+                              f"got {lc.w_normal!r}, {lc.w_normal_end!r}")
         if not (isinstance(lc.rollout_steps, int) and lc.rollout_steps >= 0 and 0 < lc.rollout_share <= 1
                 and (lc.rollout_step is None or lc.rollout_step > 0)
                 and (lc.rollout_huber is None or lc.rollout_huber > 0)):

@@ -49,6 +49,11 @@ class LossConfig:
     w_eikonal_end: float | None = None
     w_td: float = 1e-3
     w_normal: float = 1e-3
+    #: L_N's weight at the end of a training run, along the same cosine as w_eikonal_end: the
+    #: paper's case for the term is an early one (a prior against shortcuts through walls before
+    #: T has taken shape); late in a maze run its pull across narrow corridors competes with the
+    #: TD term and the anchors. None: constant
+    w_normal_end: float | None = None
     lambda_c: float = 0.5
     #: the causality weight's lambda at the end of a training run: lambda goes from lambda_c to
     #: this along the learning rate's cosine (train.py), so that the far pairs, which the weight
@@ -189,12 +194,13 @@ def _penalty(r: Tensor, huber: float | None) -> Tensor:
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
               input_grad: str = "tangent", per_pair: bool = False, lambda_c: float | Tensor | None = None,
-              w_eikonal: float | Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+              w_eikonal: float | Tensor | None = None, w_normal: float | Tensor | None = None
+              ) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
     per_pair: the logs also hold "per_pair", each pair's detached loss (B,).
     lambda_c: the causality weight's lambda now (a 0-d tensor, so that a compiled loss is not
-    recompiled as it changes); None: cfg.lambda_c. w_eikonal: L_E's weight now, likewise; None:
-    cfg.w_eikonal.
+    recompiled as it changes); None: cfg.lambda_c. w_eikonal, w_normal: L_E's and L_N's weights
+    now, likewise; None: cfg.w_eikonal, cfg.w_normal.
 
     lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path".
     input_grad: "tangent" (forward tangents) or "autograd" (double backward) for grad_q T."""
@@ -264,7 +270,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             cfg.normal_offset - batch.sg
         ) * ((batch.sg[:, None] * gg + batch.ng) ** 2).sum(-1)
         parts["normal"] = ln
-        total = total + cfg.w_normal * ln
+        total = total + (cfg.w_normal if w_normal is None else w_normal) * ln
 
     if cfg.semiconcave:
         if speed is None:

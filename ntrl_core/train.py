@@ -206,9 +206,9 @@ def train(
     # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
     input_grad = tc.input_grad if tc.input_grad != "auto" else ("tangent" if tc.compile else "autograd")
 
-    def loss_fn(batch: Batch, lower, upper, ctx, sp, lam, w_e):
+    def loss_fn(batch: Batch, lower, upper, ctx, sp, lam, w_e, w_n):
         return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad, per_pair=tc.priority > 0,
-                         lambda_c=lam, w_eikonal=w_e)
+                         lambda_c=lam, w_eikonal=w_e, w_normal=w_n)
 
     step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
 
@@ -239,6 +239,8 @@ def train(
             lam_t = torch.tensor(lam, device=device) if cfg.loss.lambda_c_end is not None else None
             w_e = scheduled_value(frac, cfg.loss.w_eikonal, cfg.loss.w_eikonal_end)  # (the same cosine)
             w_e_t = torch.tensor(w_e, device=device) if cfg.loss.w_eikonal_end is not None else None
+            w_n = scheduled_value(frac, cfg.loss.w_normal, cfg.loss.w_normal_end)
+            w_n_t = torch.tensor(w_n, device=device) if cfg.loss.w_normal_end is not None else None
             floors = ([speed_floor(frac, tc.wall_speed_start, sp.s_min, tc.wall_speed_until) for sp in speeds]
                       if tc.wall_speed_start is not None else [0.0] * len(speeds))
             total, terms = 0.0, {}
@@ -251,7 +253,7 @@ def train(
                     if fl > 0:
                         batch, sp = _floored(batch, fl), FlooredSpeed(sp, fl)
                     ctx = model.encode_cloud(cl) if cl is not None else None
-                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp, lam_t, w_e_t)
+                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp, lam_t, w_e_t, w_n_t)
                     if "per_pair" in s_parts:
                         draw.update(idx, s_parts.pop("per_pair"))
                     if rm is not None:
@@ -297,6 +299,7 @@ def train(
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    **({"lambda_c": round(lam, 6)} if cfg.loss.lambda_c_end is not None else {}),
                    **({"w_eikonal": round(w_e, 8)} if cfg.loss.w_eikonal_end is not None else {}),
+                   **({"w_normal": round(w_n, 9)} if cfg.loss.w_normal_end is not None else {}),
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
             out_of_time = tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s
             last = epoch == tc.epochs or out_of_time
