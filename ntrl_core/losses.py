@@ -51,8 +51,8 @@ class LossConfig:
     w_normal: float = 1e-3
     #: L_N's weight at the end of a training run, along the same cosine as w_eikonal_end: the
     #: paper's case for the term is an early one (a prior against shortcuts through walls before
-    #: T has taken shape); late in a maze run its pull across narrow corridors competes with the
-    #: TD term and the anchors. None: constant
+    #: T has taken shape). On the mazes, eased to 0 it did what -L_N does, within the seeds'
+    #: noise (docs/RESULTS.md 3aa), so it is off by default. None: constant
     w_normal_end: float | None = None
     lambda_c: float = 0.5
     #: the causality weight's lambda at the end of a training run: lambda goes from lambda_c to
