@@ -46,8 +46,8 @@ def param_groups(model: TimeField, weight_decay: float) -> list[dict]:
 
 
 def scheduled_value(frac: float, start: float, end: float | None) -> float:
-    """A loss setting with an end value (the causality weight's lambda, L_E's weight) at fraction
-    ``frac`` of the run: start down (or up) to end along the learning rate's cosine; end None:
+    """A loss setting with an end value (the causality weight's lambda, L_E's or L_N's weight) at
+    fraction ``frac`` of the run: start down (or up) to end along the learning rate's cosine; end None:
     start throughout."""
     if end is None:
         return start
