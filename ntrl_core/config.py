@@ -8,7 +8,7 @@ from typing import Any
 
 import yaml
 
-from .losses import LossConfig
+from .losses import SCHEDULED_LOSS_SETTINGS, LossConfig
 from .model.timefield import ModelConfig
 from .roadmap import RoadmapConfig
 from .samples import SampleConfig
@@ -155,15 +155,11 @@ class RunConfig:
                               f"1 <= grid_min_res <= grid_max_res and grid_table_size >= 1; got {m.grid_levels!r}, "
                               f"{m.grid_features!r}, {m.grid_min_res!r}, {m.grid_max_res!r}, {m.grid_table_size!r}")
         lc = self.loss
-        if not (lc.lambda_c >= 0 and (lc.lambda_c_end is None or lc.lambda_c_end >= 0)):
-            raise ConfigError(f"loss.lambda_c and loss.lambda_c_end must be >= 0 (lambda_c_end may be null); got "
-                              f"{lc.lambda_c!r}, {lc.lambda_c_end!r}")
-        if not (lc.w_eikonal >= 0 and (lc.w_eikonal_end is None or lc.w_eikonal_end >= 0)):
-            raise ConfigError(f"loss.w_eikonal and loss.w_eikonal_end must be >= 0 (w_eikonal_end may be null); "
-                              f"got {lc.w_eikonal!r}, {lc.w_eikonal_end!r}")
-        if not (lc.w_normal >= 0 and (lc.w_normal_end is None or lc.w_normal_end >= 0)):
-            raise ConfigError(f"loss.w_normal and loss.w_normal_end must be >= 0 (w_normal_end may be null); "
-                              f"got {lc.w_normal!r}, {lc.w_normal_end!r}")
+        for name in SCHEDULED_LOSS_SETTINGS:
+            start, end = getattr(lc, name), getattr(lc, name + "_end")
+            if not (start >= 0 and (end is None or end >= 0)):
+                raise ConfigError(f"loss.{name} and loss.{name}_end must be >= 0 ({name}_end may be null); "
+                                  f"got {start!r}, {end!r}")
         if not (isinstance(lc.rollout_steps, int) and lc.rollout_steps >= 0 and 0 < lc.rollout_share <= 1
                 and (lc.rollout_step is None or lc.rollout_step > 0)
                 and (lc.rollout_huber is None or lc.rollout_huber > 0)):

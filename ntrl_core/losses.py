@@ -36,6 +36,11 @@ class Batch:
         return self.qs.shape[0]
 
 
+#: the LossConfig settings that may follow the learning rate's cosine to a ``NAME_end`` value
+#: (train.py), and that ntrl_loss takes as keyword arguments of the same names
+SCHEDULED_LOSS_SETTINGS = ("lambda_c", "w_eikonal", "w_normal")
+
+
 @dataclass
 class LossConfig:
     eikonal: bool = True

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import RunConfig
-from .losses import Batch, mean_loss, ntrl_loss, roadmap_loss
+from .losses import SCHEDULED_LOSS_SETTINGS, Batch, mean_loss, ntrl_loss, roadmap_loss
 from .model.timefield import TimeField
 from .roadmap import make_roadmap
 from .robot import Robot
@@ -206,9 +206,12 @@ def train(
     # compiling needs the tangent path: aot_autograd cannot trace a double backward (check())
     input_grad = tc.input_grad if tc.input_grad != "auto" else ("tangent" if tc.compile else "autograd")
 
-    def loss_fn(batch: Batch, lower, upper, ctx, sp, lam, w_e, w_n):
-        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad, per_pair=tc.priority > 0,
-                         lambda_c=lam, w_eikonal=w_e, w_normal=w_n)
+    # the loss settings with an end value: passed in each epoch as 0-d tensors (by name, as
+    # ntrl_loss takes them), so that a compiled loss is not recompiled as they change
+    scheduled = [k for k in SCHEDULED_LOSS_SETTINGS if getattr(cfg.loss, k + "_end") is not None]
+
+    def loss_fn(batch: Batch, lower, upper, ctx, sp, now: dict[str, torch.Tensor]):
+        return ntrl_loss(model, batch, cfg.loss, lower, upper, ctx, sp, input_grad, per_pair=tc.priority > 0, **now)
 
     step_loss = torch.compile(loss_fn, dynamic=False) if tc.compile else loss_fn
 
@@ -235,12 +238,8 @@ def train(
                 scale = cosine_scale(frac, tc.lr_final_ratio)
                 for group in opt.param_groups:
                     group["lr"] = tc.lr * scale
-            lam = scheduled_value(frac, cfg.loss.lambda_c, cfg.loss.lambda_c_end)
-            lam_t = torch.tensor(lam, device=device) if cfg.loss.lambda_c_end is not None else None
-            w_e = scheduled_value(frac, cfg.loss.w_eikonal, cfg.loss.w_eikonal_end)  # (the same cosine)
-            w_e_t = torch.tensor(w_e, device=device) if cfg.loss.w_eikonal_end is not None else None
-            w_n = scheduled_value(frac, cfg.loss.w_normal, cfg.loss.w_normal_end)
-            w_n_t = torch.tensor(w_n, device=device) if cfg.loss.w_normal_end is not None else None
+            now = {k: scheduled_value(frac, getattr(cfg.loss, k), getattr(cfg.loss, k + "_end")) for k in scheduled}
+            now_t = {k: torch.tensor(v, device=device) for k, v in now.items()}
             floors = ([speed_floor(frac, tc.wall_speed_start, sp.s_min, tc.wall_speed_until) for sp in speeds]
                       if tc.wall_speed_start is not None else [0.0] * len(speeds))
             total, terms = 0.0, {}
@@ -253,7 +252,7 @@ def train(
                     if fl > 0:
                         batch, sp = _floored(batch, fl), FlooredSpeed(sp, fl)
                     ctx = model.encode_cloud(cl) if cl is not None else None
-                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp, lam_t, w_e_t, w_n_t)
+                    s_loss, s_parts = step_loss(batch, lower, upper, ctx, sp, now_t)
                     if "per_pair" in s_parts:
                         draw.update(idx, s_parts.pop("per_pair"))
                     if rm is not None:
@@ -297,9 +296,7 @@ def train(
                            out / "snapshots" / f"e{epoch:04d}.pt")
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
-                   **({"lambda_c": round(lam, 6)} if cfg.loss.lambda_c_end is not None else {}),
-                   **({"w_eikonal": round(w_e, 8)} if cfg.loss.w_eikonal_end is not None else {}),
-                   **({"w_normal": round(w_n, 9)} if cfg.loss.w_normal_end is not None else {}),
+                   **{k: round(v, 9) for k, v in now.items()},
                    "time_s": round(time.perf_counter() - t0, 3), **{k: round(v, 6) for k, v in terms.items()}}
             out_of_time = tc.time_budget_s is not None and time.perf_counter() - t0 > tc.time_budget_s
             last = epoch == tc.epochs or out_of_time
