@@ -7,6 +7,15 @@ given, RRTConnect, PRM and fast marching, on the same problems and the same exac
 Each RUN is a trained run directory (`ntrl train`). Problems: seeded pairs of free points
 (clearance > 0.01 unit) at least 0.2 unit apart. Times are per problem, one problem at a time
 (what a service sees), plus MPPI batched over all problems (amortised per problem).
+
+With --repeats N every planner plans every problem N times, in N interleaved passes (each pass
+runs all planners, each built afresh): success and lengths come from the first pass; beside its
+median time the report gives each pass's median and success rate and the median over problems
+of each problem's fastest pass. A shared 2-core host has slow phases that double every
+planner's time for minutes (docs/RESULTS.md 2t); the fastest of N passes is the planner's own
+cost, the pass medians show the host's spread. Our planners seed themselves, so every pass
+repeats the first one's work; OMPL's RNG is seeded once per process, so its passes grow new
+trees and its fastest pass is the best of N random runs (which favours it).
 """
 from __future__ import annotations
 
@@ -50,19 +59,31 @@ def run_planner(planner, starts, goals, time_limit):
     return [planner.plan(a, b, time_limit) for a, b in zip(starts, goals)]
 
 
+def repeat_summary(passes: list[list[float]]) -> dict:
+    """passes: N passes' per-problem times (N, P) -> each pass's median and the median over
+    problems of each problem's fastest pass (seconds)."""
+    if not passes or len({len(t) for t in passes}) != 1:
+        raise ValueError("passes must be one or more lists of per-problem times, all as long")
+    fastest = np.min(np.asarray(passes, dtype=float), axis=0)
+    return {"repeats": len(passes), "pass_median_time_s": [statistics.median(t) for t in passes],
+            "median_min_time_s": float(np.median(fastest))}
+
+
 def table(reports: list[dict]) -> str:
     """Markdown table of one or more JSON reports of this script."""
-    rows = ["| scene | planner | success | median ms | mean length | length / FMM | length / RRTC | solved by |",
-            "|---|---|---:|---:|---:|---:|---:|---|"]
+    rows = ["| scene | planner | success | median ms | fastest of N, median ms | mean length | length / FMM "
+            "| length / RRTC | solved by |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---|"]
     for rep in reports:
         for scene, planners in rep["scenes"].items():
             for name, s in planners.items():
                 ms = 1e3 * s.get("amortised_time_s", s["median_time_s"])
+                fast = f"{1e3 * s['median_min_time_s']:.1f} (N={s['repeats']})" if "repeats" in s else "-"
                 lf, lr = (f"{v:.3f}" if v else "-" for v in (s.get("length_vs_fmm_median"),
                                                               s.get("length_vs_rrtconnect_mean")))
                 by = ", ".join(f"{k} {v}" for k, v in s.get("solved_by", {}).items())
-                rows.append(f"| {scene} | {name} | {s['success_rate']:.0%} | {ms:.1f} | {s['mean_length']:.3f} | "
-                            f"{lf} | {lr} | {by} |")
+                rows.append(f"| {scene} | {name} | {s['success_rate']:.0%} | {ms:.1f} | {fast} | "
+                            f"{s['mean_length']:.3f} | {lf} | {lr} | {by} |")
     return "\n".join(rows)
 
 
@@ -83,8 +104,12 @@ def main() -> int:
                     "|x - goal|) (Run.cost_to_go); 0: the field as learned")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads (default: torch's own; the planner node runs 1)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="interleaved passes over the problems; >1 also reports each problem's fastest pass")
     ap.add_argument("--json")
     a = ap.parse_args()
+    if a.repeats < 1:
+        ap.error("--repeats must be at least 1")
     if a.threads is not None:
         if a.threads < 1:
             ap.error("--threads must be at least 1")
@@ -106,19 +131,27 @@ def main() -> int:
             extra["ntf"] = Run.load(a.ntf[i])
         if i < len(a.pntf):
             extra["pntf"] = Run.load(a.pntf[i])
-        jobs = [(p, make_bench_planner(run, p, a.fmm_grid, a.floor)) for p in a.planners]
-        jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go(a.floor))) for k, r in extra.items()]
-        results = {}
-        for name, planner in jobs:
-            t0 = time.perf_counter()
-            res = run_planner(planner, starts, goals, a.time_limit)
-            results[name] = res
-            sm = summarise(res)
-            sm["wall_s"] = time.perf_counter() - t0
-            scene_rep[name] = sm
-            print(f"{run.scene.name:10s} {name:10s} SR {sm['success_rate']:6.1%}"
-                  f"  median {1e3 * sm['median_time_s']:8.2f} ms"
-                  f"  mean length {sm['mean_length'] * run.scene.scale:7.3f}  solved by {sm['solved_by']}", flush=True)
+        results, times, rates = {}, {}, {}
+        for rep in range(a.repeats):
+            jobs = [(p, make_bench_planner(run, p, a.fmm_grid, a.floor)) for p in a.planners]
+            jobs += [(k, make_planner("mppi", r.robot, r.speed, r.cost_to_go(a.floor))) for k, r in extra.items()]
+            for name, planner in jobs:
+                t0 = time.perf_counter()
+                res = run_planner(planner, starts, goals, a.time_limit)
+                times.setdefault(name, []).append([r.planning_time_s for r in res])
+                rates.setdefault(name, []).append(sum(r.success for r in res) / len(res))
+                sm = summarise(res)
+                line = (f"{run.scene.name:10s} {name:10s} SR {sm['success_rate']:6.1%}"
+                        f"  median {1e3 * sm['median_time_s']:8.2f} ms")
+                if rep == 0:
+                    results[name] = res
+                    sm["wall_s"] = time.perf_counter() - t0
+                    scene_rep[name] = sm
+                    line += f"  mean length {sm['mean_length'] * run.scene.scale:7.3f}  solved by {sm['solved_by']}"
+                print(line if a.repeats == 1 else f"{line}  (pass {rep + 1} of {a.repeats})", flush=True)
+        if a.repeats > 1:
+            for name, t in times.items():
+                scene_rep[name].update(repeat_summary(t), pass_success_rate=rates[name])
         if "mppi" in a.planners:
             planner = run.planner("mppi", floor=a.floor)
             t0 = time.perf_counter()

@@ -1,0 +1,23 @@
+"""scripts/bench_planning.py's repeat summary: the fastest pass per problem, then the median."""
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+from bench_planning import repeat_summary  # noqa: E402
+
+
+def test_repeat_summary_takes_each_problems_fastest_pass():
+    passes = [[0.010, 0.002, 0.030], [0.004, 0.008, 0.020]]  # problem-wise minima 0.004, 0.002, 0.020
+    s = repeat_summary(passes)
+    assert s["repeats"] == 2
+    assert s["pass_median_time_s"] == [0.010, 0.008]
+    assert s["median_min_time_s"] == pytest.approx(0.004)  # not min of the pass medians (0.008)
+
+
+def test_repeat_summary_refuses_ragged_or_empty_passes():
+    with pytest.raises(ValueError):
+        repeat_summary([[0.1, 0.2], [0.1]])
+    with pytest.raises(ValueError):
+        repeat_summary([])
