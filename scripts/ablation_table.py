@@ -1,0 +1,117 @@
+"""The maze ablation table, from scripts/diag_weight_average.py's scores of many seeds.
+
+Runs are named MAZE_VARIANT_sSEED (e.g. maze_c_noN_s3). Each is read at the average its
+training keeps: --average (the mazes' ema0.97) unless --keep names another for its variant
+(NTF keeps 0.9: --keep ntf=ema0.9). Per maze and variant the table gives each seed's relative
+error (%), the mean and standard deviation over seeds, and against the baseline variant the
+paired difference on the seeds both have (mean, its standard error, and on how many of them
+the baseline is ahead). A later score of the same run replaces an earlier one.
+
+    python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json --keep ntf=ema0.9 \
+        [--value maze_c_ntf_s2=1.341] [--json OUT.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import statistics
+import sys
+from pathlib import Path
+
+NAME = re.compile(r"^(?P<maze>.+?)_(?P<variant>[A-Za-z0-9]+)_s(?P<seed>\d+)$")
+
+
+def parse_name(run: str) -> tuple[str, str, int]:
+    """'runs/maze_a_noC_s2' -> ('maze_a', 'noC', 2); a name not of that form raises ValueError."""
+    m = NAME.match(Path(run.rstrip("/")).name)
+    if not m:
+        raise ValueError(f"run {run!r} is not named MAZE_VARIANT_sSEED")
+    return m["maze"], m["variant"], int(m["seed"])
+
+
+def collect(rows: list[dict], average: str, keep: dict[str, str]) -> dict[tuple[str, str], dict[int, float]]:
+    """diag_weight_average rows -> {(maze, variant): {seed: relative error in %}}."""
+    out: dict[tuple[str, str], dict[int, float]] = {}
+    for r in rows:
+        maze, variant, seed = parse_name(r["run"])
+        key = keep.get(variant, average)
+        if key not in r:
+            has = sorted(k for k in r if k.startswith("ema"))
+            raise ValueError(f"run {r['run']!r} has no {key!r} score (has {has})")
+        out.setdefault((maze, variant), {})[seed] = 100.0 * r[key]["rel_error"]
+    return out
+
+
+def compare(values: dict[tuple[str, str], dict[int, float]], baseline: str) -> list[dict]:
+    """Per (maze, variant), the baseline first in each maze: seeds, mean, sd and, against the
+    baseline on shared seeds, the paired difference variant - baseline (positive: the baseline
+    is ahead, lower error)."""
+    out = []
+    for (maze, variant), by_seed in sorted(values.items(), key=lambda kv: (kv[0][0], kv[0][1] != baseline, kv[0][1])):
+        vals = [by_seed[s] for s in sorted(by_seed)]
+        row = {"maze": maze, "variant": variant, "seeds": {s: by_seed[s] for s in sorted(by_seed)},
+               "mean": statistics.fmean(vals), "sd": statistics.stdev(vals) if len(vals) > 1 else math.nan}
+        base = values.get((maze, baseline), {})
+        shared = sorted(set(by_seed) & set(base))
+        if variant != baseline and shared:
+            d = [by_seed[s] - base[s] for s in shared]
+            row["paired"] = {"n": len(d), "mean": statistics.fmean(d),
+                             "se": statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else math.nan,
+                             "baseline_ahead": sum(x > 0 for x in d)}
+        out.append(row)
+    return out
+
+
+def table(rows: list[dict], baseline: str) -> str:
+    """Markdown: one line per maze and variant."""
+    lines = [f"| maze | variant | seeds (%) | mean | sd | minus {baseline}, paired (se; {baseline} ahead) |",
+             "|---|---|---|---:|---:|---|"]
+    for r in rows:
+        seeds = " / ".join(f"s{s} {v:.3f}" for s, v in r["seeds"].items())
+        sd = "-" if math.isnan(r["sd"]) else f"{r['sd']:.3f}"
+        p = r.get("paired")
+        pair = "-"
+        if p:
+            se = "-" if math.isnan(p["se"]) else f"{p['se']:.3f}"
+            pair = f"{p['mean']:+.3f} ({se}; {p['baseline_ahead']} of {p['n']})"
+        lines.append(f"| {r['maze']} | {r['variant']} | {seeds} | {r['mean']:.3f} | {sd} | {pair} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scores", nargs="+", help="JSON files of scripts/diag_weight_average.py")
+    ap.add_argument("--average", default="ema0.97", help="the score read for each run (default ema0.97)")
+    ap.add_argument("--keep", nargs="*", default=[], metavar="VARIANT=AVERAGE",
+                    help="another average for a variant, e.g. ntf=ema0.9")
+    ap.add_argument("--value", nargs="*", default=[], metavar="RUN=PERCENT",
+                    help="a score from elsewhere (a RESULTS section), e.g. maze_c_ntf_s2=1.341")
+    ap.add_argument("--baseline", default="ours")
+    ap.add_argument("--variants", nargs="*", help="only these variants (and the baseline)")
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    try:
+        keep = dict(k.split("=", 1) for k in a.keep)
+        rows = [r for f in a.scores for r in json.loads(Path(f).read_text())["runs"]]
+        values = collect(rows, a.average, keep)
+        for item in a.value:
+            run, pct = item.split("=", 1)
+            maze, variant, seed = parse_name(run)
+            values.setdefault((maze, variant), {})[seed] = float(pct)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"ablation_table: {e}", file=sys.stderr)
+        return 2
+    if a.variants:
+        values = {k: v for k, v in values.items() if k[1] in a.variants or k[1] == a.baseline}
+    out = compare(values, a.baseline)
+    print(table(out, a.baseline))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"average": a.average, "keep": keep, "values_given": a.value,
+                                            "rows": out}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

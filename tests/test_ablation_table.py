@@ -1,0 +1,56 @@
+"""scripts/ablation_table.py: each run read at the average it keeps, paired against the baseline."""
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+from ablation_table import collect, compare, parse_name, table  # noqa: E402
+
+
+def _row(run, e97, e90):
+    return {"run": run, "ema0.97": {"rel_error": e97}, "ema0.9": {"rel_error": e90}}
+
+
+def test_parse_name_reads_maze_variant_seed_from_a_path():
+    assert parse_name("/tmp/runs/maze_a_noC_s12/") == ("maze_a", "noC", 12)
+    with pytest.raises(ValueError):
+        parse_name("maze_a_ours")
+
+
+def test_each_variant_is_read_at_its_own_average_and_later_scores_replace_earlier():
+    rows = [_row("maze_c_ours_s0", 0.0138, 0.0142), _row("maze_c_ntf_s0", 0.0137, 0.0134),
+            _row("maze_c_ours_s0", 0.0140, 0.0150)]  # a rescore of the same run
+    v = collect(rows, "ema0.97", {"ntf": "ema0.9"})
+    assert v[("maze_c", "ours")] == {0: pytest.approx(1.40)}
+    assert v[("maze_c", "ntf")] == {0: pytest.approx(1.34)}
+    with pytest.raises(ValueError):
+        collect([{"run": "maze_c_ours_s0", "last": {"rel_error": 0.01}}], "ema0.97", {})
+
+
+def test_paired_difference_uses_only_the_seeds_both_have():
+    values = {("maze_a", "ours"): {0: 1.20, 1: 1.10, 2: 1.30},
+              ("maze_a", "noN"): {0: 1.25, 1: 1.08, 5: 0.50}}  # seed 5 has no partner
+    rows = {r["variant"]: r for r in compare(values, "ours")}
+    p = rows["noN"]["paired"]
+    assert p["n"] == 2 and p["mean"] == pytest.approx((0.05 - 0.02) / 2)
+    sd = math.sqrt((0.05 - 0.015) ** 2 + (-0.02 - 0.015) ** 2)  # over n - 1 = 1
+    assert p["se"] == pytest.approx(sd / math.sqrt(2))
+    assert p["baseline_ahead"] == 1
+    assert rows["noN"]["mean"] == pytest.approx((1.25 + 1.08 + 0.50) / 3)  # its own mean: all its seeds
+    assert "paired" not in rows["ours"]
+    assert compare(values, "ours")[0]["variant"] == "ours"  # the baseline leads its maze
+    assert "+0.015 (0.035; 1 of 2)" in table(compare(values, "ours"), "ours")
+
+
+def test_a_badly_named_run_is_refused_with_a_message(tmp_path, monkeypatch, capsys):
+    import json
+
+    from ablation_table import main
+
+    f = tmp_path / "scores.json"
+    f.write_text(json.dumps({"runs": [_row("not_a_run", 0.01, 0.01)]}))
+    monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f)])
+    assert main() == 2
+    assert "MAZE_VARIANT_sSEED" in capsys.readouterr().err
