@@ -108,8 +108,8 @@ def main() -> int:
                     help="interleaved passes over the problems; >1 also reports each problem's fastest pass")
     ap.add_argument("--json")
     a = ap.parse_args()
-    if a.repeats < 1:
-        ap.error("--repeats must be at least 1")
+    if a.repeats < 1 or a.problems < 1:
+        ap.error("--repeats and --problems must be at least 1")
     if a.threads is not None:
         if a.threads < 1:
             ap.error("--threads must be at least 1")
