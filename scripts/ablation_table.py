@@ -31,6 +31,14 @@ def parse_name(run: str) -> tuple[str, str, int]:
     return m["maze"], m["variant"], int(m["seed"])
 
 
+def pair(item: str, form: str) -> tuple[str, str]:
+    """'a=b' -> ('a', 'b'); anything else raises ValueError naming the expected form."""
+    k, sep, v = item.partition("=")
+    if not sep or not k or not v:
+        raise ValueError(f"{item!r} is not of the form {form}")
+    return k, v
+
+
 def collect(rows: list[dict], average: str, keep: dict[str, str]) -> dict[tuple[str, str], dict[int, float]]:
     """diag_weight_average rows -> {(maze, variant): {seed: relative error in %}}."""
     out: dict[tuple[str, str], dict[int, float]] = {}
@@ -93,11 +101,11 @@ def main() -> int:
     ap.add_argument("--json")
     a = ap.parse_args()
     try:
-        keep = dict(k.split("=", 1) for k in a.keep)
+        keep = dict(pair(k, "--keep VARIANT=AVERAGE") for k in a.keep)
         rows = [r for f in a.scores for r in json.loads(Path(f).read_text())["runs"]]
         values = collect(rows, a.average, keep)
         for item in a.value:
-            run, pct = item.split("=", 1)
+            run, pct = pair(item, "--value RUN=PERCENT")
             maze, variant, seed = parse_name(run)
             values.setdefault((maze, variant), {})[seed] = float(pct)
     except (OSError, ValueError, KeyError) as e:

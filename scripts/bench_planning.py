@@ -11,9 +11,9 @@ Each RUN is a trained run directory (`ntrl train`). Problems: seeded pairs of fr
 With --repeats N every planner plans every problem N times, in N interleaved passes (each pass
 runs all planners, each built afresh): success and lengths come from the first pass; beside its
 median time the report gives each pass's median and success rate and the median over problems
-of each problem's fastest pass. A shared 2-core host has slow phases that double every
-planner's time for minutes (docs/RESULTS.md 2t); the fastest of N passes is the planner's own
-cost, the pass medians show the host's spread. Our planners seed themselves, so every pass
+of each problem's fastest pass. A shared 2-core host has phases: the same planners ran 2-3x
+slower on one day than on another (docs/RESULTS.md 2t, 2u); the fastest of N passes is the
+planner's own cost, the pass medians show the host's spread. Our planners seed themselves, so every pass
 repeats the first one's work; OMPL's RNG is seeded once per process, so its passes grow new
 trees and its fastest pass is the best of N random runs (which favours it).
 """

@@ -54,3 +54,15 @@ def test_a_badly_named_run_is_refused_with_a_message(tmp_path, monkeypatch, caps
     monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f)])
     assert main() == 2
     assert "MAZE_VARIANT_sSEED" in capsys.readouterr().err
+
+
+def test_an_option_without_its_equals_sign_is_refused_by_name(tmp_path, monkeypatch, capsys):
+    import json
+
+    from ablation_table import main
+
+    f = tmp_path / "scores.json"
+    f.write_text(json.dumps({"runs": [_row("maze_a_ours_s0", 0.01, 0.01)]}))
+    monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f), "--keep", "ntf"])
+    assert main() == 2
+    assert "--keep VARIANT=AVERAGE" in capsys.readouterr().err

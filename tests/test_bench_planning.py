@@ -21,3 +21,22 @@ def test_repeat_summary_refuses_ragged_or_empty_passes():
         repeat_summary([[0.1, 0.2], [0.1]])
     with pytest.raises(ValueError):
         repeat_summary([])
+
+
+def test_repeats_run_every_pass_and_report_it(tmp_path, monkeypatch):
+    """Two passes over three problems: each pass's median and success rate are in the report,
+    the fastest-pass median is no slower than any pass, and success comes from the first pass."""
+    import json
+
+    from bench_planning import main
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "rep.json"
+    monkeypatch.setattr(sys, "argv", ["bench_planning.py", str(root / "pretrained" / "c3d_0"), "--problems", "3",
+                                      "--planners", "mppi", "--threads", "1", "--repeats", "2", "--json", str(out)])
+    assert main() == 0
+    s = json.loads(out.read_text())["scenes"]["c3d_0"]["mppi"]
+    assert s["repeats"] == 2 and len(s["pass_median_time_s"]) == 2
+    assert s["pass_success_rate"] == [1.0, 1.0] and s["success_rate"] == 1.0
+    assert s["median_min_time_s"] <= min(s["pass_median_time_s"]) + 1e-12
+    assert s["median_time_s"] == pytest.approx(s["pass_median_time_s"][0])
