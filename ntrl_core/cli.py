@@ -25,6 +25,8 @@ class UsageError(ValueError):
     """Bad command-line input."""
 
 
+#: the figure formats `plot` writes (matplotlib's Agg, PDF and SVG back ends)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 USER_ERRORS = (UsageError, SceneError, ConfigError, CheckpointError, RunError)
 
 
@@ -45,6 +47,33 @@ def _point(run: Run, values: list[float] | None, what: str) -> np.ndarray:
     if run.robot.exact_clearance(u[None])[0] <= 0:
         raise UsageError(f"{what} {values} is inside an obstacle")
     return u
+
+
+def _output(path: str, flag: str = "--out", suffixes: tuple[str, ...] = ()) -> Path:
+    """The file ``path`` to write, its folder made: checked before any work, so that a typo in
+    the output costs nothing. suffixes: the formats accepted (empty: any)."""
+    out = Path(path)
+    if suffixes and out.suffix.lower() not in suffixes:
+        raise UsageError(f"{flag} {path}: the file type must be one of {', '.join(suffixes)}")
+    if out.is_dir():
+        raise UsageError(f"{flag} {path} is a directory, not a file")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{flag} {path}: cannot make its folder: {e.strerror or e}") from None
+    return out
+
+
+def _at_least(value: int, least: int, flag: str) -> None:
+    if value < least:
+        raise UsageError(f"{flag} must be at least {least}, got {value}")
+
+
+def _time_limit(args) -> float | None:
+    t = args.time_limit
+    if t is not None and not (np.isfinite(t) and t > 0):
+        raise UsageError(f"--time-limit must be a positive number of seconds, got {t}")
+    return t
 
 
 def result_to_json(run: Run, r: PlanResult) -> dict:
@@ -107,6 +136,7 @@ def cmd_train(args) -> int:
         cfg.train.eval_every = args.eval_every
     if args.compile:
         cfg.train.compile = True
+    cfg.check()  # the command line's overrides too, before anything is written
     if cfg.train.device.startswith("cuda"):
         import torch
 
@@ -158,20 +188,23 @@ def cmd_field(args) -> int:
     from .baselines.fmm import grid_centres, grid_points
     from .evaluate import field_on_grid
 
+    _at_least(args.grid, 2, "--grid")
+    out = _output(args.out)
+    speed_out = _output(args.speed_out, "--speed-out") if args.speed_out else None
     run = _load_run(args)
     goal = _point(run, args.goal, "goal")
-    if args.grid < 2:
-        raise UsageError("--grid must be at least 2")
     t = field_on_grid(run.model, run.robot, goal, args.grid, run.cost_to_go().ctx) * run.scene.scale
     pts = grid_points(grid_centres(run.robot, args.grid))
     free = (run.robot.exact_clearance(pts) > 0).reshape(t.shape)
     t = np.where(free, t, np.nan)
-    np.save(args.out, t.astype(np.float64))
-    if args.speed_out:
+    with out.open("wb") as fh:  # np.save(path) would add ".npy" to a name without it
+        np.save(fh, t.astype(np.float64))
+    if speed_out is not None:
         import torch
 
         s = run.speed(torch.as_tensor(pts)).numpy().reshape(t.shape)
-        np.save(args.speed_out, np.where(free, s, np.nan))
+        with speed_out.open("wb") as fh:
+            np.save(fh, np.where(free, s, np.nan))
     print(json.dumps({"out": args.out, "shape": list(t.shape), "speed_out": args.speed_out}))
     return 0
 
@@ -189,10 +222,11 @@ def _set_threads(args) -> None:
 
 def cmd_plan(args) -> int:
     _set_threads(args)
+    time_limit = _time_limit(args)
     run = _load_run(args)
     start, goal = _point(run, args.start, "start"), _point(run, args.goal, "goal")
     planner = run.planner(args.planner)
-    r = planner.plan(start, goal, args.time_limit)
+    r = planner.plan(start, goal, time_limit)
     print(json.dumps(result_to_json(run, r)))
     return 0 if r.success else 1
 
@@ -222,14 +256,16 @@ def cmd_eval(args) -> int:
     from .evaluate import summarise
 
     _set_threads(args)
+    time_limit = _time_limit(args)
+    out_path = _output(args.out)
     run = _load_run(args)
     starts, goals = read_problems(run, args.problems)
     planner = run.planner(args.planner)
-    results = [planner.plan(s, g, args.time_limit) for s, g in zip(starts, goals)]
+    results = [planner.plan(s, g, time_limit) for s, g in zip(starts, goals)]
     out = {"planner": args.planner, "results": [result_to_json(run, r) for r in results],
            "summary": summarise(results)}
     out["summary"]["mean_length"] *= run.scene.scale
-    Path(args.out).write_text(json.dumps(out, indent=1))
+    out_path.write_text(json.dumps(out, indent=1))
     print(json.dumps(out["summary"]))
     return 0
 
@@ -237,10 +273,12 @@ def cmd_eval(args) -> int:
 def cmd_fmm_error(args) -> int:
     from .evaluate import default_eval_goals, fmm_error
 
-    run = _load_run(args)
-    goals = default_eval_goals(run.robot, args.goals)
+    _at_least(args.grid, 2, "--grid")
+    _at_least(args.goals, 1, "--goals")
     if args.ref_grid is not None and args.ref_grid < args.grid:
         raise UsageError(f"--ref-grid ({args.ref_grid}) must be at least --grid ({args.grid})")
+    run = _load_run(args)
+    goals = default_eval_goals(run.robot, args.goals)
     e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx, ref_grid=args.ref_grid)
     print(json.dumps({"mean_abs_error": e["abs_error"] * run.scene.scale, "mean_rel_error": e["rel_error"],
                       "spurious_minima": e["spurious_minima"], "rel_error_per_goal": e["rel_error_per_goal"],
@@ -253,9 +291,11 @@ def cmd_fmm_error(args) -> int:
 def cmd_plot(args) -> int:
     from .plots import plot_field
 
+    _at_least(args.grid, 2, "--grid")
+    out = _output(args.out, suffixes=PLOT_SUFFIXES)
     run = _load_run(args)
     goal = _point(run, args.goal, "goal")
-    plot_field(run, goal, args.out, grid=args.grid)
+    plot_field(run, goal, out, grid=args.grid)
     print(json.dumps({"out": args.out}))
     return 0
 

@@ -173,6 +173,16 @@ class RunConfig:
             raise ConfigError(f"roadmap.nodes must be an integer >= 0; with nodes, nodes > neighbours >= 1, "
                               f"sources >= 1, edge_samples >= 2, pairs >= 1 and weight >= 0; got {r.nodes!r}, "
                               f"{r.neighbours!r}, {r.sources!r}, {r.edge_samples!r}, {r.pairs!r}, {r.weight!r}")
+        t = self.train
+        counts = {"epochs": (t.epochs, 1), "batch_size": (t.batch_size, 1), "steps_per_epoch": (t.steps_per_epoch, 1),
+                  "eval_every": (t.eval_every, 0), "eval_grid": (t.eval_grid, 2)}
+        for name, (value, least) in counts.items():
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= least):
+                raise ConfigError(f"train.{name} must be an integer of at least {least}; got {value!r}")
+        if not (isinstance(t.lr, (int, float)) and t.lr > 0):
+            raise ConfigError(f"train.lr must be a number > 0; got {t.lr!r}")
+        if t.time_budget_s is not None and not (isinstance(t.time_budget_s, (int, float)) and t.time_budget_s > 0):
+            raise ConfigError(f"train.time_budget_s must be > 0 seconds, or null; got {t.time_budget_s!r}")
         rm = self.train.rollback_max_repeats
         if not (isinstance(rm, int) and rm >= 0):
             raise ConfigError(f"train.rollback_max_repeats must be an integer >= 0; got {rm!r}")
@@ -186,7 +196,6 @@ class RunConfig:
         vp = self.train.val_pairs
         if not isinstance(vp, int) or vp < 0 or (vp and not self.train.eval_every):
             raise ConfigError(f"train.val_pairs must be an integer >= 0, and needs train.eval_every > 0; got {vp!r}")
-        t = self.train
         if not (t.priority >= 0 and 0 <= t.priority_uniform <= 1):
             raise ConfigError(f"train.priority must be >= 0 and train.priority_uniform in [0, 1]; got "
                               f"{t.priority!r}, {t.priority_uniform!r}")

@@ -178,6 +178,17 @@ BAD = [
     (["train", "{dir}/bad.yaml", "--out", "{dir}/x"], "YAML"),
     (["eval", "{run}", "--problems", "{dir}/bad.json", "--out", "{dir}/o.json"], "not valid JSON"),
     (["field", "{run}", "--goal", "2.0", "0.5", "--grid", "8", "--out", "{dir}/t.npy"], "inside an obstacle"),
+    (["field", "{run}", "--goal", "0.5", "0.5", "--grid", "8", "--out", "{dir}"], "is a directory"),
+    (["plot", "{run}", "--goal", "0.5", "0.5", "--grid", "1", "--out", "{dir}/f.png"], "--grid must be at least 2"),
+    (["plot", "{run}", "--goal", "0.5", "0.5", "--out", "{dir}/f.xyz"], "file type must be one of"),
+    (["fmm-error", "{run}", "--grid", "1"], "--grid must be at least 2"),
+    (["fmm-error", "{run}", "--grid", "8", "--goals", "0"], "--goals must be at least 1"),
+    (["plan", "{run}", "--start", "0.5", "0.5", "--goal", "3.5", "0.5", "--time-limit", "-1"],
+     "--time-limit must be a positive number"),
+    (["eval", "{run}", "--problems", "{dir}/bad.json", "--out", "{dir}/o.json", "--time-limit", "nan"],
+     "--time-limit must be a positive number"),
+    (["train", "{dir}/scene.yaml", "--out", "{dir}/never", "--epochs", "0"], "train.epochs must be an integer of at "
+     "least 1"),
 ]
 
 
@@ -189,6 +200,27 @@ def test_bad_input_exits_non_zero_with_one_clear_line(run, capsys, argv, msg):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and msg in err and "Traceback" not in err
+
+
+def test_refused_training_writes_nothing(run, capsys):
+    assert main(["train", str(run / "scene.yaml"), "--out", str(run / "never"), "--epochs", "-2"]) == 2
+    assert not (run / "never").exists()
+
+
+def test_outputs_land_at_the_path_given_their_folders_made(run, capsys, tmp_path):
+    """field writes exactly --out (np.save alone would add .npy to a name without it) and makes
+    missing folders; eval and plot make theirs too."""
+    t, s = tmp_path / "a" / "b" / "field", tmp_path / "c" / "speed.npy"
+    assert main(["field", str(run / "run"), "--goal", "0.5", "0.5", "--grid", "6", "--out", str(t),
+                 "--speed-out", str(s)]) == 0
+    assert np.load(t).shape == (6, 6) and np.load(s).shape == (6, 6) and not t.with_suffix(".npy").exists()
+    (tmp_path / "p.json").write_text(json.dumps({"problems": [{"start": [0.5, 0.5], "goal": [3.5, 0.5]}]}))
+    assert main(["eval", str(run / "run"), "--problems", str(tmp_path / "p.json"), "--out",
+                 str(tmp_path / "d" / "r.json")]) == 0
+    assert len(json.loads((tmp_path / "d" / "r.json").read_text())["results"]) == 1
+    assert main(["plot", str(run / "run"), "--goal", "0.5", "1.0", "--grid", "12", "--out",
+                 str(tmp_path / "e" / "f.png")]) == 0
+    assert (tmp_path / "e" / "f.png").stat().st_size > 1000
 
 
 def test_corrupt_checkpoint_is_reported_not_raised(run, capsys, tmp_path):
