@@ -142,6 +142,7 @@ def cmd_train(args) -> int:
 
         if not torch.cuda.is_available():
             raise UsageError("--device cuda asked for, but this torch sees no CUDA device")
+    goals = default_eval_goals(robot, cfg.train.eval_goals)  # refuses a scene with no free space
     init = None
     if args.init:
         init = _init_model(args.init, robot.dof, cfg)  # before --out, which may be the same run
@@ -153,7 +154,6 @@ def cmd_train(args) -> int:
     t0 = time.perf_counter()
     samples = make_samples(robot, speed, cfg.samples)
     t_samples = time.perf_counter() - t0
-    goals = default_eval_goals(robot, cfg.train.eval_goals)
     refs: dict = {}  # fast marching per goal, solved at the first evaluation only
     evaluator = ((lambda m: fmm_error(m, robot, speed, goals, cfg.train.eval_grid, ref_grid=cfg.train.eval_ref_grid,
                                       refs=refs)) if cfg.train.eval_every else None)

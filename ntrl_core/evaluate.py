@@ -11,6 +11,7 @@ from .baselines.fmm import fmm_travel_time, grid_centres, grid_points, interpola
 from .model.timefield import TimeField
 from .planners.base import Planner, PlanResult
 from .robot import Robot
+from .scene.base import SceneError
 from .speed import SpeedField
 
 
@@ -116,7 +117,8 @@ def default_eval_goals(robot: Robot, count: int = 3, seed: int = 7) -> np.ndarra
         q = q[robot.exact_clearance(q) > margin]
         if len(q) >= count:
             return q[:count]
-    raise ValueError("no free space to place evaluation goals")
+    raise SceneError(f"the scene has no free space (found {len(q)} free points of 4000 drawn in its bounds, "
+                     f"{count} needed): do its obstacles cover the bounds?")
 
 
 def summarise(results: Sequence[PlanResult]) -> dict:

@@ -205,6 +205,10 @@ def test_bad_input_exits_non_zero_with_one_clear_line(run, capsys, argv, msg):
 def test_refused_training_writes_nothing(run, capsys):
     assert main(["train", str(run / "scene.yaml"), "--out", str(run / "never"), "--epochs", "-2"]) == 2
     assert not (run / "never").exists()
+    # a box over the whole bounds: no free space to sample, evaluate or plan in
+    (run / "full.yaml").write_text("dim: 2\nbounds: [[0, 0], [1, 1]]\nboxes:\n  - {center: [0.5, 0.5], size: [2, 2]}\n")
+    assert main(["train", str(run / "full.yaml"), "--out", str(run / "never"), "--epochs", "1"]) == 2
+    assert "no free space" in capsys.readouterr().err and not (run / "never").exists()
 
 
 def test_outputs_land_at_the_path_given_their_folders_made(run, capsys, tmp_path):
