@@ -141,7 +141,7 @@ def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:
     if name in ("mppi", "gradient", "fallback") and cost is None:
         raise ValueError(f"planner {name!r} needs a trained field")
     if name in ("mppi", "gradient", "fallback"):
-        from .planners.common import MarchConfig
+        from .planners.march import MarchConfig
 
         # the tensors a field planner hands its cost go where the field's weights are (a run
         # loaded on a GPU gets its queries there; the loop and the steps stay on the host)

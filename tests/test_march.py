@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from ntrl_core.planners import EuclideanCostToGo, MarchConfig
-from ntrl_core.planners.common import plan_by_march
+from ntrl_core.planners.march import plan_by_march
 from ntrl_core.robot import PointRobot
 from ntrl_core.scene.base import Scene
 from ntrl_core.validate import validate_path
@@ -211,7 +211,7 @@ def test_an_escape_jump_is_certified_from_the_last_state_of_the_path() -> None:
     to the jump target: that segment, not one from the post-step x_new, must be clear."""
     import dataclasses
 
-    from ntrl_core.planners.common import _escape_stalls
+    from ntrl_core.planners.march import _escape_stalls
     from ntrl_core.scene.boxes import Boxes
 
     # unit box; a wall at x = -0.1 (|y| < 0.2) between the head and its goal

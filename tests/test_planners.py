@@ -25,7 +25,7 @@ from ntrl_core.planners import (
     segments_clear,
     shortcut_path,
 )
-from ntrl_core.planners.common import segments_certified_np
+from ntrl_core.planners.march import segments_certified_np
 from ntrl_core.robot import PointRobot
 from ntrl_core.scene.base import Scene
 from ntrl_core.validate import path_length, validate_path
@@ -727,7 +727,7 @@ def test_clearance_np_takes_the_exact_path_for_few_points_and_torch_for_many() -
     """The numpy steps' clearance: exact float64 numpy up to a few thousand points, the robot's
     torch clearance beyond (faster there, and exact for these obstacles); the same values, and
     robots without a cheap exact clearance always take torch."""
-    from ntrl_core.planners.common import clearance_np
+    from ntrl_core.planners.march import clearance_np
     from ntrl_core.scene.base import EXACT_NUMPY_MAX as _EXACT_MAX
     from ntrl_core.scene.boxes import Boxes
 
@@ -806,7 +806,7 @@ def test_mppi_applied_steps_are_certified_long_held_or_plain() -> None:
     (checked densely); saturated actions along free space get stretched, actions into a wall
     are held (or, given the rollouts, replaced by the cheapest covered rollout step), and short
     ones pass unchanged."""
-    from ntrl_core.planners.common import step_limit
+    from ntrl_core.planners.march import step_limit
     from ntrl_core.scene.boxes import Boxes
 
     rng = np.random.default_rng(3)

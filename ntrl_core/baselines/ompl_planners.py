@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from ..planners.base import PlanResult
-from ..planners.common import check_point
+from ..planners.problem import check_point
 from ..robot import Robot, lipschitz_bound
 from ..validate import path_length, validate_path
 

@@ -1,10 +1,11 @@
 """Planners over a learned time field, plus the classical planners used as fallback and baselines."""
 from .base import Planner, PlanResult
-from .common import MarchConfig, check_problem
 from .cost import CostToGo, EuclideanCostToGo
 from .fallback import FallbackPlanner, TGuidedRRT, TGuidedRRTConfig
 from .gradient import GradientConfig, GradientPlanner
+from .march import MarchConfig
 from .mppi import MPPIConfig, MPPIPlanner
+from .problem import check_problem
 from .shortcut import ShortcutConfig, resample_path, segments_clear, shortcut_path
 
 __all__ = [

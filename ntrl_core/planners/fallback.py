@@ -10,8 +10,8 @@ import torch
 
 from ..robot import Robot
 from .base import Planner, PlanResult
-from .common import check_batch, check_problem, error_result, finish_path, plan_one
 from .cost import CostToGo
+from .problem import check_batch, check_problem, error_result, finish_path, plan_one
 from .shortcut import ShortcutConfig, segments_clear
 
 

@@ -23,7 +23,7 @@ from ..robot import Robot
 from ..speed import SpeedField
 from ..validate import path_length, validate_path
 from .base import PlanResult
-from .common import check_point
+from .problem import check_point
 
 
 class FMMPlanner:

@@ -15,8 +15,9 @@ import torch
 
 from ..robot import Robot
 from .base import PlanResult
-from .common import MarchConfig, cost_tensor, host, long_step, plan_by_march, plan_one, safe_step, step_limit
 from .cost import CostToGo
+from .march import MarchConfig, cost_tensor, host, long_step, plan_by_march, safe_step, step_limit
+from .problem import plan_one
 from .shortcut import ShortcutConfig
 
 

@@ -22,7 +22,8 @@ import torch
 
 from ..robot import Robot, lipschitz_bound
 from .base import PlanResult
-from .common import (
+from .cost import CostToGo
+from .march import (
     MarchConfig,
     balls_cover,
     clearance_np,
@@ -30,11 +31,10 @@ from .common import (
     host,
     long_target,
     plan_by_march,
-    plan_one,
     segments_certified_np,
     step_limit,
 )
-from .cost import CostToGo
+from .problem import plan_one
 from .shortcut import ShortcutConfig
 
 
