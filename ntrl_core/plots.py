@@ -55,6 +55,8 @@ def plot_field(run, goal: np.ndarray, out: str | Path, grid: int = 200, levels: 
             ax.plot(ps[:, 0], ps[:, 1], "-", color="orange", lw=1.5)
         ax.set_aspect("equal")
         ax.set_title(title)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
     fig.colorbar(im, ax=axs[:2], shrink=0.8, label="speed S*")
     ok = np.isfinite(t_model) & np.isfinite(t_fmm)
     if error_panel:
@@ -66,9 +68,14 @@ def plot_field(run, goal: np.ndarray, out: str | Path, grid: int = 200, levels: 
         ax.set_aspect("equal")
         ax.set_title("learned - fast marching (blue: too low)")
         fig.colorbar(em, ax=ax, shrink=0.8, label="T error (scene units)")
+    # a 3D field is drawn as one slice, but the error is over the whole grid: the title says both
+    where = f", slice z = {g[2]:.3g}" if scene.dim == 3 else ""
+    title = f"{scene.name}: T contours{where}"
     if ok.any():
         mae = float(np.abs(t_model[ok] - t_fmm[ok]).mean())
-        fig.suptitle(f"{scene.name}: T contours; mean |T - T_fmm| = {mae:.3g} ({mae / np.nanmean(t_fmm[ok]):.2%})")
+        title += (f"; mean |T - T_fmm| over the {n}^{scene.dim} grid = {mae:.3g} "
+                  f"({mae / np.nanmean(t_fmm[ok]):.2%})")
+    fig.suptitle(title)
     fig.savefig(out, dpi=110)
     plt.close(fig)
 

@@ -302,3 +302,19 @@ def test_diag_error_by_range_splits_fmm_errors_exactly(run, tmp_path, capsys):
         assert np.isclose(r["rel"], w, atol=1e-5)
         assert np.isclose(r["near_wall"] + r["open"], r["rel"])
         assert np.isclose(np.mean([r[f"q{j}"] for j in range(4)]), r["rel"], rtol=0.1)  # quartiles ~ equal weights
+
+
+def test_plot_of_a_3d_field_names_its_slice_and_grid(monkeypatch, tmp_path):
+    """A 3D field is drawn as the z slice through the goal; the error in the title is over the
+    whole grid, and the title says both."""
+    from pathlib import Path
+
+    import ntrl_core.plots as plots
+    from ntrl_core.run import Run
+
+    figs = []
+    monkeypatch.setattr(plots.plt, "close", figs.append)
+    run = Run.load(Path(__file__).resolve().parent.parent / "pretrained" / "c3d_0")
+    plots.plot_field(run, run.scene.to_unit(np.array([0.5, 0.5, 0.5])), tmp_path / "f.png", grid=12)
+    title = figs[0]._suptitle.get_text()
+    assert "slice z = 0.5" in title and "12^3 grid" in title and (tmp_path / "f.png").is_file()
