@@ -1,15 +1,19 @@
 """The high-level API: a trained run directory (scene, robot, speed, model) and its planners.
 
+``Run.travel_time``, ``Run.plan`` and ``Run.plan_batch`` take and give scene units, as the
+command line does; everything below them works in the unit box (scene/base.py).
+
 RUN/ holds checkpoint.pt, config.yaml (the RunConfig used), log.jsonl (one record per epoch),
 run.json (what was trained on and how it went) and scene/ (a copy of the scene file and its
 assets, so a run stays usable when the original files move).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +24,7 @@ from torch import Tensor
 from .checkpoint import load_checkpoint
 from .config import RunConfig
 from .model.timefield import FieldCostToGo, TimeField, field_time_and_grad
-from .planners.base import Planner
+from .planners.base import Planner, PlanResult
 from .robot import PointRobot
 from .scene.base import Scene, SceneError
 from .scene.io import load_scene
@@ -67,6 +71,8 @@ class Run:
     embed: Callable[[Tensor, Tensor | None], Tensor] | None = None
     #: the compiled form of timefield.field_time_and_grad (set by compile_inference)
     compiled_grad: Callable | None = None
+    #: planners that plan / plan_batch made, by name (made once: each holds a copy of the field)
+    _planners: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
@@ -125,6 +131,7 @@ class Run:
                 cost.set_goals(torch.full((n, self.model.dof), 0.5))
                 cost.time_and_grad(q)
         self.embed = fn
+        self._planners.clear()  # made before: they would not use it
         return time.perf_counter() - t0
 
     def planner(self, name: str = "mppi", robot=None, floor: float = 1.0) -> Planner:
@@ -132,6 +139,52 @@ class Run:
         (e.g. ``run.robot.with_obstacles(points)``) to plan and check against; default run.robot.
         floor: see ``cost_to_go`` (0: the field as learned)."""
         return make_planner(name, robot if robot is not None else self.robot, self.speed, self.cost_to_go(floor))
+
+
+    # --- scene units -----------------------------------------------------------------------
+    def _unit(self, q, what: str) -> np.ndarray:
+        """(B, dof) or (dof,) scene coordinates -> (B, dof) unit coordinates."""
+        a = np.asarray(q, dtype=np.float64)
+        a = a[None] if a.ndim == 1 else a
+        if a.ndim != 2 or a.shape[1] != self.robot.dof:
+            raise ValueError(f"{what} must be (B, {self.robot.dof}) or ({self.robot.dof},) scene coordinates, "
+                             f"got shape {np.shape(q)}")
+        return self.scene.to_unit(a)
+
+    def travel_time(self, starts, goals) -> np.ndarray:
+        """The learned T(q_s, q_g) in scene units (the time at unit speed, so a length).
+        starts, goals: (B, dof) or (dof,) scene coordinates -> (B,). The field as trained: no
+        check that the points are free or within the bounds."""
+        s, g = self._unit(starts, "starts"), self._unit(goals, "goals")
+        if len(s) != len(g):
+            raise ValueError(f"starts and goals differ in count: {len(s)} and {len(g)}")
+        cost = self.cost_to_go(numpy_max=0)
+        dev = next(self.model.parameters()).device
+        with torch.no_grad():
+            t = self.model(torch.as_tensor(s, dtype=torch.float32, device=dev),
+                           torch.as_tensor(g, dtype=torch.float32, device=dev), cost.ctx)
+        return t.double().cpu().numpy() * self.scene.scale
+
+    def plan_batch(self, starts, goals, planner: str = "mppi", time_limit: float | None = None) -> list[PlanResult]:
+        """Plan P problems at once. starts, goals: (P, dof) scene coordinates. Each PlanResult's
+        path (first = start, last = goal) and length are in scene units; its ``info`` is as the
+        planner reported it (unit box). A start or goal out of bounds or in collision fails its
+        own problem with an error, not the batch."""
+        if planner not in self._planners:
+            self._planners[planner] = self.planner(planner)
+        s, g = self._unit(starts, "starts"), self._unit(goals, "goals")
+        results = self._planners[planner].plan_batch(s, g, time_limit)
+        return [self._to_scene(r) for r in results]
+
+    def plan(self, start, goal, planner: str = "mppi", time_limit: float | None = None) -> PlanResult:
+        """One problem, as plan_batch. start, goal: (dof,) scene coordinates."""
+        return self.plan_batch(start, goal, planner, time_limit)[0]
+
+    def _to_scene(self, r: PlanResult) -> PlanResult:
+        path = np.asarray(r.path, dtype=np.float64)
+        if path.ndim == 2 and path.shape[1] == self.robot.dof:
+            path = self.scene.from_unit(path)
+        return dataclasses.replace(r, path=path, length=r.length * self.scene.scale)
 
 
 def make_planner(name: str, robot, speed: SpeedField, cost=None) -> Planner:

@@ -1,0 +1,62 @@
+"""Run's scene-unit API: travel times, single and batched plans, in the scene's own units."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ntrl_core.baselines.fmm import grid_centres, grid_points
+from ntrl_core.evaluate import field_on_grid
+from ntrl_core.run import Run
+from ntrl_core.validate import path_length, validate_path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def maze():
+    return Run.load(ROOT / "pretrained" / "maze_a")
+
+
+def test_travel_time_is_the_field_in_scene_units(maze):
+    goal = np.array([8.5, 8.5])
+    n = 8
+    grid = field_on_grid(maze.model, maze.robot, maze.scene.to_unit(goal), n).reshape(-1)
+    pts = maze.scene.from_unit(grid_points(grid_centres(maze.robot, n)))
+    t = maze.travel_time(pts, np.repeat(goal[None], len(pts), axis=0))
+    assert t.shape == (n * n,)
+    np.testing.assert_allclose(t, grid * maze.scene.scale, rtol=1e-5, atol=1e-6)
+    # a point to itself takes no time; maze_a is 10 x 10 units, so a far pair takes several
+    assert abs(maze.travel_time([1.5, 1.5], [1.5, 1.5])[0]) < 0.05
+    assert maze.travel_time([1.5, 1.5], [8.5, 8.5])[0] > np.hypot(7, 7)
+
+
+def test_wrong_shapes_raise_a_clear_error(maze):
+    with pytest.raises(ValueError, match=r"\(B, 2\)"):
+        maze.travel_time([1.0, 2.0, 3.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="differ in count"):
+        maze.travel_time([[1.0, 2.0], [2.0, 2.0]], [1.0, 2.0])
+
+
+def test_plan_answers_in_scene_units_and_checks_the_path(maze):
+    start, goal = np.array([1.5, 1.5]), np.array([8.5, 8.5])
+    r = maze.plan(start, goal)
+    assert r.success and r.error is None
+    np.testing.assert_allclose(r.path[0], start, atol=1e-9)
+    np.testing.assert_allclose(r.path[-1], goal, atol=1e-9)
+    assert np.isclose(r.length, path_length(r.path))
+    # the same path in the unit box passes the exact check
+    assert validate_path(maze.robot, maze.scene.to_unit(r.path)).valid
+    # it is the unit planner's answer, converted
+    u = maze.planner("mppi").plan(maze.scene.to_unit(start), maze.scene.to_unit(goal))
+    np.testing.assert_allclose(maze.scene.to_unit(r.path), u.path, atol=1e-9)
+
+
+def test_plan_batch_fails_only_the_bad_problem(maze):
+    starts = np.array([[1.5, 1.5], [12.0, 1.0], [1.5, 8.5]])
+    goals = np.array([[8.5, 8.5], [8.5, 8.5], [8.5, 1.5]])
+    rs = maze.plan_batch(starts, goals, planner="gradient")
+    assert [r.success for r in rs] == [True, False, True]
+    assert "out of bounds" in rs[1].error
+    for r, s, g in zip(rs[::2], starts[::2], goals[::2]):
+        np.testing.assert_allclose([r.path[0], r.path[-1]], [s, g], atol=1e-9)
+    assert "gradient" in maze._planners  # made once, reused
