@@ -8,7 +8,10 @@ paired difference on the seeds both have (mean, its standard error, and on how m
 the baseline is ahead). A later score of the same run replaces an earlier one.
 
     python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json --keep ntf=ema0.9 \
-        [--value maze_c_ntf_s2=1.341] [--json OUT.json]
+        [--value maze_c_ntf_s2=1.341] [--json OUT.json] [--plot FIG.png]
+
+--plot draws one panel per maze: each seed's error as a dot, the mean as a bar across, the
+baseline's mean as a dashed line, on a log scale (the metrics lie up to 6x above ours).
 """
 from __future__ import annotations
 
@@ -20,6 +23,9 @@ import statistics
 import sys
 from pathlib import Path
 
+#: the paper's names for the variants' run names, for the figure
+LABELS = {"noE": "-L_E", "noTD": "-L_TD", "noN": "-L_N", "noC": "-L_C", "ntf": "NTF", "pntf": "P-NTF",
+          "deepnorm": "DN", "mrn": "MRN", "iqe": "IQE", "pqe": "PQE", "euclidean": "Euclidean"}
 NAME = re.compile(r"^(?P<maze>.+?)_(?P<variant>[A-Za-z0-9]+)_s(?P<seed>\d+)$")
 
 
@@ -88,6 +94,41 @@ def table(rows: list[dict], baseline: str) -> str:
     return "\n".join(lines)
 
 
+def plot(rows: list[dict], baseline: str, out: str | Path, order: list[str] | None = None) -> None:
+    """compare's rows as a figure: a panel per maze, variants in ``order`` (default: as rows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    mazes = sorted({r["maze"] for r in rows})
+    names = order or list(dict.fromkeys(r["variant"] for r in rows))
+    names = [baseline] + [v for v in names if v != baseline]
+    fig, axs = plt.subplots(1, len(mazes), figsize=(4.2 * len(mazes), 3.8), sharey=True, constrained_layout=True,
+                            squeeze=False)
+    for ax, maze in zip(axs[0], mazes):
+        by = {r["variant"]: r for r in rows if r["maze"] == maze}
+        for i, v in enumerate(names):
+            if v not in by:
+                continue
+            r = by[v]
+            ax.hlines(r["mean"], i - 0.35, i + 0.35, color="C0" if v == baseline else "0.3", lw=2.5)
+            ax.plot([i] * len(r["seeds"]), list(r["seeds"].values()), "k.", ms=5)
+        if baseline in by:
+            ax.axhline(by[baseline]["mean"], color="C0", ls="--", lw=1)
+        ax.set_xticks(range(len(names)), [LABELS.get(v, v) for v in names], rotation=60, ha="right")
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_yticks([1, 1.5, 2, 3, 5, 8])
+        ax.set_title(maze)
+        ax.grid(axis="y", which="both", alpha=0.3)
+    axs[0][0].set_ylabel("relative error against fast marching (%)")
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scores", nargs="+", help="JSON files of scripts/diag_weight_average.py")
@@ -99,6 +140,7 @@ def main() -> int:
     ap.add_argument("--baseline", default="ours")
     ap.add_argument("--variants", nargs="*", help="only these variants (and the baseline)")
     ap.add_argument("--json")
+    ap.add_argument("--plot", metavar="FIG.png", help="a figure of the table: a panel per maze")
     a = ap.parse_args()
     try:
         keep = dict(pair(k, "--keep VARIANT=AVERAGE") for k in a.keep)
@@ -118,6 +160,8 @@ def main() -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"average": a.average, "keep": keep, "values_given": a.value,
                                             "rows": out}, indent=1))
+    if a.plot:
+        plot(out, a.baseline, a.plot, a.variants)
     return 0
 
 

@@ -66,3 +66,21 @@ def test_an_option_without_its_equals_sign_is_refused_by_name(tmp_path, monkeypa
     monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f), "--keep", "ntf"])
     assert main() == 2
     assert "--keep VARIANT=AVERAGE" in capsys.readouterr().err
+
+
+def test_plot_draws_a_panel_per_maze_with_each_seed(tmp_path, monkeypatch):
+    import ablation_table
+    import matplotlib.pyplot as plt
+
+    values = {("maze_a", "ours"): {0: 1.2, 1: 1.1}, ("maze_a", "noN"): {0: 1.25},
+              ("maze_b", "ours"): {0: 1.1}, ("maze_b", "euclidean"): {0: 2.0, 3: 2.2}}
+    figs = []
+    monkeypatch.setattr(plt, "close", figs.append)  # keeps the figure to look at
+    ablation_table.plot(compare(values, "ours"), "ours", tmp_path / "f.png", ["noN", "euclidean"])
+    assert (tmp_path / "f.png").stat().st_size > 5000
+    axs = figs[0].axes
+    assert [ax.get_title() for ax in axs] == ["maze_a", "maze_b"]
+    # ticks: the baseline first, then the order asked for; dots: one per seed present in that maze
+    assert [t.get_text() for t in axs[0].get_xticklabels()] == ["ours", "-L_N", "Euclidean"]
+    dots = [sum(len(line.get_xdata()) for line in ax.lines if line.get_marker() == ".") for ax in axs]
+    assert dots == [3, 3]
