@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -50,17 +51,25 @@ def _point(run: Run, values: list[float] | None, what: str) -> np.ndarray:
 
 
 def _output(path: str, flag: str = "--out", suffixes: tuple[str, ...] = ()) -> Path:
-    """The file ``path`` to write, its folder made: checked before any work, so that a typo in
-    the output costs nothing. suffixes: the formats accepted (empty: any)."""
+    """The file ``path`` to write, checked before any work so that a typo in it costs nothing:
+    not a folder, and its folder either there and writable or makeable in the nearest folder
+    that is (``_ready`` makes it when the result is there). suffixes: the formats accepted."""
     out = Path(path)
     if suffixes and out.suffix.lower() not in suffixes:
         raise UsageError(f"{flag} {path}: the file type must be one of {', '.join(suffixes)}")
     if out.is_dir():
         raise UsageError(f"{flag} {path} is a directory, not a file")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"{flag} {path}: cannot make its folder: {e.strerror or e}") from None
+    base = out.absolute().parent
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir() or not os.access(base, os.W_OK):
+        raise UsageError(f"{flag} {path}: cannot write in {base}")
+    return out
+
+
+def _ready(out: Path) -> Path:
+    """``out`` with its folder made (after _output's check)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
     return out
 
 
@@ -197,13 +206,13 @@ def cmd_field(args) -> int:
     pts = grid_points(grid_centres(run.robot, args.grid))
     free = (run.robot.exact_clearance(pts) > 0).reshape(t.shape)
     t = np.where(free, t, np.nan)
-    with out.open("wb") as fh:  # np.save(path) would add ".npy" to a name without it
+    with _ready(out).open("wb") as fh:  # np.save(path) would add ".npy" to a name without it
         np.save(fh, t.astype(np.float64))
     if speed_out is not None:
         import torch
 
         s = run.speed(torch.as_tensor(pts)).numpy().reshape(t.shape)
-        with speed_out.open("wb") as fh:
+        with _ready(speed_out).open("wb") as fh:
             np.save(fh, np.where(free, s, np.nan))
     print(json.dumps({"out": args.out, "shape": list(t.shape), "speed_out": args.speed_out}))
     return 0
@@ -265,7 +274,7 @@ def cmd_eval(args) -> int:
     out = {"planner": args.planner, "results": [result_to_json(run, r) for r in results],
            "summary": summarise(results)}
     out["summary"]["mean_length"] *= run.scene.scale
-    out_path.write_text(json.dumps(out, indent=1))
+    _ready(out_path).write_text(json.dumps(out, indent=1))
     print(json.dumps(out["summary"]))
     return 0
 
@@ -295,7 +304,7 @@ def cmd_plot(args) -> int:
     out = _output(args.out, suffixes=PLOT_SUFFIXES)
     run = _load_run(args)
     goal = _point(run, args.goal, "goal")
-    plot_field(run, goal, out, grid=args.grid)
+    plot_field(run, goal, _ready(out), grid=args.grid)
     print(json.dumps({"out": args.out}))
     return 0
 

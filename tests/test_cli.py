@@ -211,6 +211,17 @@ def test_refused_training_writes_nothing(run, capsys):
     assert "no free space" in capsys.readouterr().err and not (run / "never").exists()
 
 
+def test_a_refused_command_makes_no_output_folder(run, capsys, tmp_path):
+    # the goal is inside the box: refused after the output was checked, before its folder is made
+    assert main(["field", str(run / "run"), "--goal", "2.0", "0.5", "--grid", "6", "--out",
+                 str(tmp_path / "new" / "t.npy")]) == 2
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "file").write_text("x")
+    assert main(["field", str(run / "run"), "--goal", "0.5", "0.5", "--grid", "6", "--out",
+                 str(tmp_path / "file" / "t.npy")]) == 2
+    assert "cannot write in" in capsys.readouterr().err
+
+
 def test_outputs_land_at_the_path_given_their_folders_made(run, capsys, tmp_path):
     """field writes exactly --out (np.save alone would add .npy to a name without it) and makes
     missing folders; eval and plot make theirs too."""
