@@ -151,19 +151,22 @@ class Run:
                              f"got shape {np.shape(q)}")
         return self.scene.to_unit(a)
 
-    def travel_time(self, starts, goals) -> np.ndarray:
+    def travel_time(self, starts, goals, chunk: int = 65536) -> np.ndarray:
         """The learned T(q_s, q_g) in scene units (the time at unit speed, so a length).
         starts, goals: (B, dof) or (dof,) scene coordinates -> (B,). The field as trained: no
         check that the points are free or within the bounds."""
         s, g = self._unit(starts, "starts"), self._unit(goals, "goals")
         if len(s) != len(g):
             raise ValueError(f"starts and goals differ in count: {len(s)} and {len(g)}")
-        cost = self.cost_to_go(numpy_max=0)
+        ctx = self.cost_to_go(numpy_max=0).ctx
         dev = next(self.model.parameters()).device
+        out = []
         with torch.no_grad():
-            t = self.model(torch.as_tensor(s, dtype=torch.float32, device=dev),
-                           torch.as_tensor(g, dtype=torch.float32, device=dev), cost.ctx)
-        return t.double().cpu().numpy() * self.scene.scale
+            for i in range(0, len(s), chunk):  # bounded memory for a field's worth of pairs
+                t = self.model(torch.as_tensor(s[i:i + chunk], dtype=torch.float32, device=dev),
+                               torch.as_tensor(g[i:i + chunk], dtype=torch.float32, device=dev), ctx)
+                out.append(t.double().cpu().numpy())
+        return np.concatenate(out) * self.scene.scale if out else np.zeros(0)
 
     def plan_batch(self, starts, goals, planner: str = "mppi", time_limit: float | None = None) -> list[PlanResult]:
         """Plan P problems at once. starts, goals: (P, dof) scene coordinates. Each PlanResult's

@@ -25,6 +25,8 @@ def test_travel_time_is_the_field_in_scene_units(maze):
     t = maze.travel_time(pts, np.repeat(goal[None], len(pts), axis=0))
     assert t.shape == (n * n,)
     np.testing.assert_allclose(t, grid * maze.scene.scale, rtol=1e-5, atol=1e-6)
+    goals = np.repeat(goal[None], len(pts), axis=0)
+    np.testing.assert_allclose(maze.travel_time(pts, goals, chunk=5), t, rtol=1e-6)  # chunks join up
     # a point to itself takes no time; maze_a is 10 x 10 units, so a far pair takes several
     assert abs(maze.travel_time([1.5, 1.5], [1.5, 1.5])[0]) < 0.05
     assert maze.travel_time([1.5, 1.5], [8.5, 8.5])[0] > np.hypot(7, 7)
