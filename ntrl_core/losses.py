@@ -64,6 +64,10 @@ class LossConfig:
     #: this along the learning rate's cosine (train.py), so that the far pairs, which the weight
     #: discounts by exp(-lambda T), count in full once the near levels are set. None: constant
     lambda_c_end: float | None = None
+    #: divide the causality weights by their batch mean, so that they reorder the pairs (the near
+    #: first) without scaling the paper's terms down against the roadmap anchors, which they do
+    #: not weigh: by ~0.5 in maze_a and maze_b, ~0.7 in the more open maze_c (mean T 1.5 / 0.77)
+    causality_mean_one: bool = False
     td_step: float = 0.02  # unit lengths (arms: 0.005)
     #: the TD step's cost: "start" charges h / S*(q), the speed where the step begins (the demo);
     #: "path" charges h times the trapezoid mean of 1 / S* at td_points points along the step, so
@@ -294,7 +298,8 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
     if cfg.causality:
         # a weight, not a target: without the detach the optimiser would just inflate T
         lam = cfg.lambda_c if lambda_c is None else lambda_c
-        total = total * torch.exp(-lam * t.detach())
+        w = torch.exp(-lam * t.detach())
+        total = total * (w / w.mean() if cfg.causality_mean_one else w)
 
     logs = {k: v.detach().mean() for k, v in parts.items()}
     logs["T_mean"] = t.detach().mean()

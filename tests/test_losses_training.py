@@ -317,6 +317,20 @@ def test_causality_weight_downweights_long_pairs():
     assert 0 < float(loss_c) < float(loss_nc)
 
 
+def test_causality_weights_of_mean_one_reorder_pairs_without_scaling_the_loss():
+    """Per pair, the weighted loss is the unweighted one times exp(-lambda T) / its batch mean:
+    the near pairs still count more than the far, and the weights average to one."""
+    batch, far = _free_batch(), ScaledEuclid(2.0)
+    base = dict(td=False, normal=False)
+    _, raw = ntrl_loss(far, batch, LossConfig(causality=False, **base), LO, HI, per_pair=True)
+    _, plain = ntrl_loss(far, batch, LossConfig(**base), LO, HI, per_pair=True)
+    _, one = ntrl_loss(far, batch, LossConfig(causality_mean_one=True, **base), LO, HI, per_pair=True)
+    w_plain, w_one = plain["per_pair"] / raw["per_pair"], one["per_pair"] / raw["per_pair"]
+    assert float(w_plain.mean()) < 0.9  # the paper's weight scales the loss down
+    assert float(w_one.mean()) == pytest.approx(1.0, rel=1e-4)
+    torch.testing.assert_close(w_one, w_plain / w_plain.mean(), rtol=1e-4, atol=1e-6)
+
+
 def test_the_causality_lambda_passed_in_replaces_the_configs():
     batch, far = _free_batch(), ScaledEuclid(2.0)
     for lam in (0.0, 0.5, 2.0):
