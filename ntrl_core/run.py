@@ -140,7 +140,6 @@ class Run:
         floor: see ``cost_to_go`` (0: the field as learned)."""
         return make_planner(name, robot if robot is not None else self.robot, self.speed, self.cost_to_go(floor))
 
-
     # --- scene units -----------------------------------------------------------------------
     def _unit(self, q, what: str) -> np.ndarray:
         """(B, dof) or (dof,) scene coordinates -> (B, dof) unit coordinates."""
