@@ -10,6 +10,10 @@ the baseline is ahead). A later score of the same run replaces an earlier one.
     python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json --keep ntf=ema0.9 \
         [--value maze_c_ntf_s2=1.341] [--json OUT.json] [--plot FIG.png]
 
+--suffix SUFFIX reads one protocol's runs out of files that hold several: variants named
+VARIANTSUFFIX (maze_c_noCrw05_s0) are read as VARIANT, SUFFIX alone as the baseline, and every
+other run is left out.
+
 --plot draws one panel per maze: each seed's error as a dot, the mean as a bar across, the
 baseline's mean as a dashed line, on a log scale (the metrics lie up to 6x above ours).
 """
@@ -45,11 +49,26 @@ def pair(item: str, form: str) -> tuple[str, str]:
     return k, v
 
 
-def collect(rows: list[dict], average: str, keep: dict[str, str]) -> dict[tuple[str, str], dict[int, float]]:
-    """diag_weight_average rows -> {(maze, variant): {seed: relative error in %}}."""
+def strip_suffix(variant: str, suffix: str, baseline: str) -> str | None:
+    """'noCrw05' -> 'noC', 'rw05' -> baseline, 'noC' -> None (not of the protocol)."""
+    if variant == suffix:
+        return baseline
+    if variant.endswith(suffix) and len(variant) > len(suffix):
+        return variant[: -len(suffix)]
+    return None
+
+
+def collect(rows: list[dict], average: str, keep: dict[str, str], suffix: str | None = None,
+            baseline: str = "ours") -> dict[tuple[str, str], dict[int, float]]:
+    """diag_weight_average rows -> {(maze, variant): {seed: relative error in %}}; with suffix,
+    only that protocol's runs, named as strip_suffix names them."""
     out: dict[tuple[str, str], dict[int, float]] = {}
     for r in rows:
         maze, variant, seed = parse_name(r["run"])
+        if suffix:
+            variant = strip_suffix(variant, suffix, baseline)
+            if variant is None:
+                continue
         key = keep.get(variant, average)
         if key not in r:
             has = sorted(k for k in r if k.startswith("ema"))
@@ -139,13 +158,14 @@ def main() -> int:
                     help="a score from elsewhere (a RESULTS section), e.g. maze_c_ntf_s2=1.341")
     ap.add_argument("--baseline", default="ours")
     ap.add_argument("--variants", nargs="*", help="only these variants (and the baseline)")
+    ap.add_argument("--suffix", help="read only variants named VARIANTSUFFIX, as VARIANT (SUFFIX alone: the baseline)")
     ap.add_argument("--json")
     ap.add_argument("--plot", metavar="FIG.png", help="a figure of the table: a panel per maze")
     a = ap.parse_args()
     try:
         keep = dict(pair(k, "--keep VARIANT=AVERAGE") for k in a.keep)
         rows = [r for f in a.scores for r in json.loads(Path(f).read_text())["runs"]]
-        values = collect(rows, a.average, keep)
+        values = collect(rows, a.average, keep, a.suffix, a.baseline)
         for item in a.value:
             run, pct = pair(item, "--value RUN=PERCENT")
             maze, variant, seed = parse_name(run)

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
-from ablation_table import collect, compare, parse_name, table  # noqa: E402
+from ablation_table import collect, compare, parse_name, strip_suffix, table  # noqa: E402
 
 
 def _row(run, e97, e90):
@@ -84,3 +84,14 @@ def test_plot_draws_a_panel_per_maze_with_each_seed(tmp_path, monkeypatch):
     assert [t.get_text() for t in axs[0].get_xticklabels()] == ["ours", "-L_N", "Euclidean"]
     dots = [sum(len(line.get_xdata()) for line in ax.lines if line.get_marker() == ".") for ax in axs]
     assert dots == [3, 3]
+
+
+def test_a_suffix_reads_one_protocol_out_of_several():
+    rows = [_row("maze_c_ours_s0", 0.0138, 0.0142), _row("maze_c_rw05_s0", 0.0130, 0.0131),
+            _row("maze_c_noCrw05_s0", 0.0133, 0.0135), _row("maze_c_ntfrw05_s0", 0.0129, 0.0127),
+            _row("maze_c_noC_s0", 0.0135, 0.0141)]
+    v = collect(rows, "ema0.97", {"ntf": "ema0.9"}, suffix="rw05")
+    assert set(v) == {("maze_c", "ours"), ("maze_c", "noC"), ("maze_c", "ntf")}
+    assert v[("maze_c", "ours")] == {0: pytest.approx(1.30)}
+    assert v[("maze_c", "ntf")] == {0: pytest.approx(1.27)}  # read at the average its variant keeps
+    assert strip_suffix("rw05", "rw05", "ours") == "ours" and strip_suffix("noC", "rw05", "ours") is None
