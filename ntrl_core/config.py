@@ -274,6 +274,12 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # with them, 1.5-2.0 % on all three mazes (docs/RESULTS.md 3n), and in 3D 150 epochs
         # reach 5-6 % where they reach 7-22 % without (docs/RESULTS.md 3o)
         cfg.roadmap = RoadmapConfig(nodes=20_000)
+    if kind == "maze":
+        # the anchors at a quarter of the weight: 0.07-0.13 points lower than at 1.0 on every
+        # maze and seed measured, where 0.1 is 0.3 points worse on maze_b; the paper's local terms
+        # then carry more of the fit between the anchors (docs/RESULTS.md 3ac). 3D kinds keep 1.0
+        # (not measured)
+        cfg.roadmap.weight = 0.25
     if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1
