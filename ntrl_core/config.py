@@ -275,10 +275,10 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # reach 5-6 % where they reach 7-22 % without (docs/RESULTS.md 3o)
         cfg.roadmap = RoadmapConfig(nodes=20_000)
     if kind == "maze":
-        # the anchors at a quarter of the weight: 0.07-0.13 points lower than at 1.0 on every
-        # maze and seed measured, where 0.1 is 0.3 points worse on maze_b; the paper's local terms
-        # then carry more of the fit between the anchors (docs/RESULTS.md 3ac). 3D kinds keep 1.0
-        # (not measured)
+        # the anchors at a quarter of the weight: lower than at 1.0 in six of seven paired runs
+        # over the three mazes, 0.07 points on average; 0.5 is level with it (maze_c prefers it)
+        # and 0.1 worse (docs/RESULTS.md 3ac). The causality weight scales the paper's terms,
+        # not the anchors, so the two together set their balance. 3D kinds keep 1.0 (not measured)
         cfg.roadmap.weight = 0.25
     if kind == "arm":
         cfg.model.sigma = 0.2
