@@ -202,7 +202,7 @@ def cmd_field(args) -> int:
     speed_out = _output(args.speed_out, "--speed-out") if args.speed_out else None
     run = _load_run(args)
     goal = _point(run, args.goal, "goal")
-    t = field_on_grid(run.model, run.robot, goal, args.grid, run.cost_to_go().ctx) * run.scene.scale
+    t = field_on_grid(run.model, run.robot, goal, args.grid, run.context()) * run.scene.scale
     pts = grid_points(grid_centres(run.robot, args.grid))
     free = (run.robot.exact_clearance(pts) > 0).reshape(t.shape)
     t = np.where(free, t, np.nan)
@@ -288,7 +288,7 @@ def cmd_fmm_error(args) -> int:
         raise UsageError(f"--ref-grid ({args.ref_grid}) must be at least --grid ({args.grid})")
     run = _load_run(args)
     goals = default_eval_goals(run.robot, args.goals)
-    e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.cost_to_go().ctx, ref_grid=args.ref_grid)
+    e = fmm_error(run.model, run.robot, run.speed, goals, args.grid, run.context(), ref_grid=args.ref_grid)
     print(json.dumps({"mean_abs_error": e["abs_error"] * run.scene.scale, "mean_rel_error": e["rel_error"],
                       "spurious_minima": e["spurious_minima"], "rel_error_per_goal": e["rel_error_per_goal"],
                       "grid": args.grid,

@@ -98,13 +98,17 @@ class Run:
     def cost_to_go(self, floor: float = 1.0, numpy_max: int = 32) -> FieldCostToGo:
         """The field as the planners see it: max(T, floor * |x - goal|) (FieldCostToGo;
         numpy_max: its numpy copy's batch limit, 0: torch only)."""
-        ctx = None
-        if self.model.encoder is not None:
-            cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
-            with torch.no_grad():
-                ctx = self.model.encode_cloud(cloud)
-        return FieldCostToGo(self.model, ctx, embed=self.embed, floor=floor, grad_fn=self.compiled_grad,
+        return FieldCostToGo(self.model, self.context(), embed=self.embed, floor=floor, grad_fn=self.compiled_grad,
                              numpy_max=numpy_max)
+
+    def context(self) -> Tensor | None:
+        """What the model is conditioned on: its encoding of the scene's surface samples for a
+        point-cloud model, None for the others (the ``ctx`` of every field evaluation)."""
+        if self.model.encoder is None:
+            return None
+        cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
+        with torch.no_grad():
+            return self.model.encode_cloud(cloud)
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and
@@ -157,7 +161,7 @@ class Run:
         s, g = self._unit(starts, "starts"), self._unit(goals, "goals")
         if len(s) != len(g):
             raise ValueError(f"starts and goals differ in count: {len(s)} and {len(g)}")
-        ctx = self.cost_to_go(numpy_max=0).ctx
+        ctx = self.context()
         dev = next(self.model.parameters()).device
         out = []
         with torch.no_grad():

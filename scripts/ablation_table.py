@@ -173,6 +173,10 @@ def main() -> int:
         for item in a.value:
             run, pct = pair(item, "--value RUN=PERCENT")
             maze, variant, seed = parse_name(run)
+            if a.suffix:  # a figure from elsewhere is named as the protocol's runs are
+                variant = strip_suffix(variant, a.suffix, a.baseline)
+                if variant is None:
+                    raise ValueError(f"--value {run}: not a run of --suffix {a.suffix} (name it VARIANT{a.suffix})")
             values.setdefault((maze, variant), {})[seed] = float(pct)
     except (OSError, ValueError, KeyError) as e:
         print(f"ablation_table: {e}", file=sys.stderr)

@@ -95,3 +95,24 @@ def test_a_suffix_reads_one_protocol_out_of_several():
     assert v[("maze_c", "ours")] == {0: pytest.approx(1.30)}
     assert v[("maze_c", "ntf")] == {0: pytest.approx(1.27)}  # read at the average its variant keeps
     assert strip_suffix("rw05", "rw05", "ours") == "ours" and strip_suffix("noC", "rw05", "ours") is None
+
+
+def test_a_value_given_with_a_suffix_must_be_of_that_protocol(tmp_path, monkeypatch, capsys):
+    """--value maze_c_ntf_s2=... is a weight-1.0 figure: with --suffix rw025 it would slip into
+    that table as its NTF row, so it is refused; maze_c_ntfrw025_s2 is read as ntf."""
+    import json
+
+    from ablation_table import main
+
+    f = tmp_path / "scores.json"
+    f.write_text(json.dumps({"runs": [_row("maze_c_rw025_s2", 0.013, 0.013)]}))
+    out = tmp_path / "t.json"
+    monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f), "--suffix", "rw025", "--value",
+                                      "maze_c_ntf_s2=1.34"])
+    assert main() == 2
+    assert "not a run of --suffix rw025" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f), "--suffix", "rw025", "--value",
+                                      "maze_c_ntfrw025_s2=1.34", "--json", str(out)])
+    assert main() == 0
+    rows = {r["variant"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows["ntf"]["seeds"] == {"2": 1.34} and rows["ntf"]["paired"]["mean"] == pytest.approx(1.34 - 1.3)

@@ -327,5 +327,5 @@ def test_plot_of_a_3d_field_names_its_slice_and_grid(monkeypatch, tmp_path):
     monkeypatch.setattr(plots.plt, "close", figs.append)
     run = Run.load(Path(__file__).resolve().parent.parent / "pretrained" / "c3d_0")
     plots.plot_field(run, run.scene.to_unit(np.array([0.5, 0.5, 0.5])), tmp_path / "f.png", grid=12)
-    title = figs[0]._suptitle.get_text()
+    title = figs[0].get_suptitle()
     assert "slice z = 0.5" in title and "12^3 grid" in title and (tmp_path / "f.png").is_file()

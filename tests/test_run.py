@@ -61,4 +61,28 @@ def test_plan_batch_fails_only_the_bad_problem(maze):
     assert "out of bounds" in rs[1].error
     for r, s, g in zip(rs[::2], starts[::2], goals[::2]):
         np.testing.assert_allclose([r.path[0], r.path[-1]], [s, g], atol=1e-9)
-    assert "gradient" in maze._planners  # made once, reused
+    made = maze._planners["gradient"]
+    assert maze.plan(starts[0], goals[0], planner="gradient").success
+    assert maze._planners["gradient"] is made  # made once, reused
+
+
+def test_a_cloud_conditioned_run_is_evaluated_on_its_own_scene(maze):
+    """Run.context(): a point-cloud model's field is conditioned on the encoding of its scene's
+    surface, the same for travel_time as for the planners' cost-to-go; others get None."""
+    import dataclasses
+
+    import torch
+
+    from ntrl_core.model.timefield import ModelConfig, TimeField
+
+    assert maze.context() is None
+    torch.manual_seed(0)
+    model = TimeField(2, ModelConfig(point_cloud=True, tokens=8, token_dim=16, width=32, blocks=1, n_freq=16))
+    torch.nn.init.normal_(model.attention.wo.weight, std=0.5)  # untrained attention starts as identity
+    run = dataclasses.replace(maze, model=model, _planners={})
+    ctx = run.context()
+    assert ctx is not None and torch.equal(ctx, run.cost_to_go().ctx)
+    s, g = np.array([[1.5, 1.5]]), np.array([[8.5, 8.5]])
+    want = model(torch.as_tensor(maze.scene.to_unit(s), dtype=torch.float32),
+                 torch.as_tensor(maze.scene.to_unit(g), dtype=torch.float32), ctx)
+    np.testing.assert_allclose(run.travel_time(s, g), want.detach().numpy() * maze.scene.scale, rtol=1e-5)
