@@ -183,6 +183,10 @@ def main() -> int:
         return 2
     if a.variants:
         values = {k: v for k, v in values.items() if k[1] in a.variants or k[1] == a.baseline}
+    if not values:
+        print("ablation_table: no runs selected (check --average, --suffix and --variants against the run names)",
+              file=sys.stderr)
+        return 2
     out = compare(values, a.baseline)
     print(table(out, a.baseline))
     if a.json:

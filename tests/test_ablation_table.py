@@ -116,3 +116,19 @@ def test_a_value_given_with_a_suffix_must_be_of_that_protocol(tmp_path, monkeypa
     assert main() == 0
     rows = {r["variant"]: r for r in json.loads(out.read_text())["rows"]}
     assert rows["ntf"]["seeds"] == {"2": 1.34} and rows["ntf"]["paired"]["mean"] == pytest.approx(1.34 - 1.3)
+
+
+def test_a_selection_with_no_runs_is_refused_before_any_output(tmp_path, monkeypatch, capsys):
+    """A --suffix that matches no run name would have printed an empty table and failed in the
+    figure's axis range; it is one line and exit 2, and no figure is written."""
+    import json
+
+    from ablation_table import main
+
+    f = tmp_path / "scores.json"
+    f.write_text(json.dumps({"runs": [_row("maze_c_rw025_s2", 0.013, 0.013)]}))
+    fig = tmp_path / "f.png"
+    monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(f), "--suffix", "rw05", "--plot", str(fig)])
+    assert main() == 2
+    assert "no runs selected" in capsys.readouterr().err
+    assert not fig.exists()
