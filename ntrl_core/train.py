@@ -290,10 +290,13 @@ def train(
             prev_loss = epoch_loss
             if ema is not None:  # once an epoch, after the rollback: a spike is never averaged in
                 ema.update_parameters(model)
-            if out and tc.snapshots and epoch > tc.epochs - tc.snapshots:
-                (out / "snapshots").mkdir(exist_ok=True)
-                torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()},
-                           out / "snapshots" / f"e{epoch:04d}.pt")
+            if out and tc.snapshots:
+                # a window over the last N epochs, not the last N of tc.epochs: a run that its
+                # time budget or target stops early would otherwise end with none
+                snaps = out / "snapshots"
+                snaps.mkdir(exist_ok=True)
+                torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, snaps / f"e{epoch:04d}.pt")
+                (snaps / f"e{epoch - tc.snapshots:04d}.pt").unlink(missing_ok=True)
             rec = {"epoch": epoch, "loss": epoch_loss, "rolled_back": rolled,
                    **({"wall_speed_floor": round(max(floors), 6)} if tc.wall_speed_start is not None else {}),
                    **{k: round(v, 9) for k, v in now.items()},

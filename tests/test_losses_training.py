@@ -981,3 +981,18 @@ def test_snapshots_keep_the_trained_weights_of_the_last_epochs(tmp_path):
     with pytest.raises(ConfigError, match="snapshots"):
         cfg.train.snapshots = -1
         train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
+
+
+def test_snapshots_are_the_last_epochs_run_when_training_stops_early(tmp_path):
+    """A run that stops before train.epochs (here its target; a time budget alike) keeps the
+    snapshots of the last N epochs it ran, not those of epochs it never reached."""
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 50, 64, 1
+    cfg.train.eval_every, cfg.train.snapshots, cfg.train.target_rel_error = 6, 3, 0.5
+    b = _free_batch()
+    batch = Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
+    train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, tmp_path / "run",
+          evaluator=lambda m: {"rel_error": 0.1}, progress=False)
+    files = sorted(f.name for f in (tmp_path / "run" / "snapshots").glob("*.pt"))
+    assert files == ["e0004.pt", "e0005.pt", "e0006.pt"]
