@@ -91,7 +91,8 @@ class TrainConfig:
     #: keep the trained weights of the last N epochs (after each epoch's rollback decision) as
     #: RUN/snapshots/eNNNN.pt, so that other averages of them can be scored after the run
     #: (scripts/diag_weight_average.py); ~1 MB each for a point robot's field, the older ones
-    #: deleted as training goes (so a run stopped by time_budget_s keeps its last N). 0 = none
+    #: deleted as training goes (so a run stopped by time_budget_s keeps its last N), and an
+    #: earlier run's in the same folder when training starts. 0 = none
     snapshots: int = 0
 
 

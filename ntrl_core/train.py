@@ -220,6 +220,10 @@ def train(
     if out:
         out.mkdir(parents=True, exist_ok=True)
         log_f = open(out / "log.jsonl", "a", buffering=1)
+        if tc.snapshots:
+            # an earlier run's in the same folder would be read as this one's (epochs restart at 1)
+            for f in (out / "snapshots").glob("e*.pt"):
+                f.unlink()
     records: list[dict] = []
     history: deque = deque(maxlen=tc.rollback_keep)  # (loss, model state, optimiser state)
     prev_loss: float | None = None

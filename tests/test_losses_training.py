@@ -996,3 +996,8 @@ def test_snapshots_are_the_last_epochs_run_when_training_stops_early(tmp_path):
           evaluator=lambda m: {"rel_error": 0.1}, progress=False)
     files = sorted(f.name for f in (tmp_path / "run" / "snapshots").glob("*.pt"))
     assert files == ["e0004.pt", "e0005.pt", "e0006.pt"]
+    # a second run in the same folder (stopped at its first evaluation, epoch 2) keeps only its own
+    cfg.train.eval_every = 2
+    train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, tmp_path / "run",
+          evaluator=lambda m: {"rel_error": 0.1}, progress=False)
+    assert sorted(f.name for f in (tmp_path / "run" / "snapshots").glob("*.pt")) == ["e0001.pt", "e0002.pt"]
