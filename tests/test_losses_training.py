@@ -951,16 +951,21 @@ def test_weight_average_follows_the_trained_weights_and_is_what_is_kept(tmp_path
         train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, progress=False)
 
 
+def _tiny_run(epochs: int, steps: int) -> tuple[RunConfig, Batch]:
+    """A tiny field's config and a free-space batch, for tests of what a run writes."""
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = epochs, 64, steps
+    b = _free_batch()
+    return cfg, Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
+
+
 def test_snapshots_keep_the_trained_weights_of_the_last_epochs(tmp_path):
     """train.snapshots N: RUN/snapshots/eNNNN.pt for the last N epochs, each the trained (not
     the averaged) weights of that epoch as the evaluator saw them; none without it, and a bad
     value is refused."""
-    cfg = RunConfig()
-    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
-    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 5, 64, 2
+    cfg, batch = _tiny_run(5, 2)
     cfg.train.eval_every, cfg.train.ema_decay, cfg.train.snapshots = 1, 0.5, 3
-    b = _free_batch()
-    batch = Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
     seen = []
 
     def evaluator(m):
@@ -986,12 +991,8 @@ def test_snapshots_keep_the_trained_weights_of_the_last_epochs(tmp_path):
 def test_snapshots_are_the_last_epochs_run_when_training_stops_early(tmp_path):
     """A run that stops before train.epochs (here its target; a time budget alike) keeps the
     snapshots of the last N epochs it ran, not those of epochs it never reached."""
-    cfg = RunConfig()
-    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
-    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 50, 64, 1
+    cfg, batch = _tiny_run(50, 1)
     cfg.train.eval_every, cfg.train.snapshots, cfg.train.target_rel_error = 6, 3, 0.5
-    b = _free_batch()
-    batch = Batch(*(x.float() for x in (b.qs, b.qg, b.ss, b.sg, b.ns, b.ng)))
     train(PointRobot(Scene(2, [0, 0], [1, 1])), batch, cfg, tmp_path / "run",
           evaluator=lambda m: {"rel_error": 0.1}, progress=False)
     files = sorted(f.name for f in (tmp_path / "run" / "snapshots").glob("*.pt"))
