@@ -83,6 +83,8 @@ def test_a_cloud_conditioned_run_is_evaluated_on_its_own_scene(maze):
     ctx = run.context()
     assert ctx is not None and torch.equal(ctx, run.cost_to_go().ctx)
     s, g = np.array([[1.5, 1.5]]), np.array([[8.5, 8.5]])
-    want = model(torch.as_tensor(maze.scene.to_unit(s), dtype=torch.float32),
-                 torch.as_tensor(maze.scene.to_unit(g), dtype=torch.float32), ctx)
-    np.testing.assert_allclose(run.travel_time(s, g), want.detach().numpy() * maze.scene.scale, rtol=1e-5)
+    qs, qg = (torch.as_tensor(maze.scene.to_unit(x), dtype=torch.float32) for x in (s, g))
+    want = model(qs, qg, ctx).detach().numpy() * maze.scene.scale
+    # the conditioning moves this field, so a travel_time that lost or replaced it would differ
+    assert abs(float(want[0]) - float(model(qs, qg, torch.zeros_like(ctx))[0]) * maze.scene.scale) > 0.1
+    np.testing.assert_allclose(run.travel_time(s, g), want, rtol=1e-5)
