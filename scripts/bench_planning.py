@@ -122,10 +122,13 @@ def main() -> int:
                        "command": " ".join(sys.argv)}, "scenes": {}}
     for i, rd in enumerate(a.runs):
         run = Run.load(rd)
+        # two runs of one scene (say, an old and a new field) must not overwrite each other's report
+        key = run.scene.name if run.scene.name not in report["scenes"] else f"{run.scene.name} ({Path(rd).name})"
+        report["meta"].setdefault("runs", {})[key] = str(rd)
         starts, goals = problems(run, a.problems, a.seed)
         scene_rep = {}
         if a.compile:
-            report["meta"].setdefault("compile_s", {})[run.scene.name] = run.compile_inference()
+            report["meta"].setdefault("compile_s", {})[key] = run.compile_inference()
         extra = {}
         if i < len(a.ntf):
             extra["ntf"] = Run.load(a.ntf[i])
@@ -141,7 +144,7 @@ def main() -> int:
                 times.setdefault(name, []).append([r.planning_time_s for r in res])
                 rates.setdefault(name, []).append(sum(r.success for r in res) / len(res))
                 sm = summarise(res)
-                line = (f"{run.scene.name:10s} {name:10s} SR {sm['success_rate']:6.1%}"
+                line = (f"{key:10s} {name:10s} SR {sm['success_rate']:6.1%}"
                         f"  median {1e3 * sm['median_time_s']:8.2f} ms")
                 if rep == 0:
                     results[name] = res
@@ -158,7 +161,7 @@ def main() -> int:
             res = planner.plan_batch(starts, goals, a.time_limit)
             dt = time.perf_counter() - t0
             scene_rep["mppi_batched"] = {**summarise(res), "amortised_time_s": dt / len(starts)}
-            print(f"{run.scene.name:10s} mppi x{len(starts)} batched: {1e3 * dt / len(starts):.2f} ms per problem, "
+            print(f"{key:10s} mppi x{len(starts)} batched: {1e3 * dt / len(starts):.2f} ms per problem, "
                   f"SR {summarise(res)['success_rate']:.1%}", flush=True)
         # path length against the fast-marching geodesic and RRTConnect, problem by problem
         if "fmm" in results:
@@ -174,7 +177,7 @@ def main() -> int:
                     scene_rep[name]["length_vs_rrtconnect_mean"] = statistics.fmean(ratios)
         for k in scene_rep:
             scene_rep[k]["mean_length"] = scene_rep[k]["mean_length"] * run.scene.scale
-        report["scenes"][run.scene.name] = scene_rep
+        report["scenes"][key] = scene_rep
     if a.json:
         Path(a.json).write_text(json.dumps(report, indent=1))
     return 0

@@ -40,3 +40,24 @@ def test_repeats_run_every_pass_and_report_it(tmp_path, monkeypatch):
     assert s["pass_success_rate"] == [1.0, 1.0] and s["success_rate"] == 1.0
     assert s["median_min_time_s"] <= min(s["pass_median_time_s"]) + 1e-12
     assert s["median_time_s"] == pytest.approx(s["pass_median_time_s"][0])
+
+
+def test_two_runs_of_one_scene_are_both_reported(tmp_path, monkeypatch):
+    """An old and a new field of the same scene, compared in one call: the second one's report
+    is kept under its own key (it used to overwrite the first), and meta says which run is which."""
+    import json
+    import shutil
+
+    from bench_planning import main
+
+    root = Path(__file__).resolve().parent.parent
+    copy = tmp_path / "c3d_0_copy"
+    shutil.copytree(root / "pretrained" / "c3d_0", copy)
+    out = tmp_path / "two.json"
+    monkeypatch.setattr(sys, "argv", ["bench_planning.py", str(root / "pretrained" / "c3d_0"), str(copy),
+                                      "--problems", "2", "--planners", "mppi", "--threads", "1", "--json", str(out)])
+    assert main() == 0
+    rep = json.loads(out.read_text())
+    assert set(rep["scenes"]) == {"c3d_0", "c3d_0 (c3d_0_copy)"}
+    assert rep["meta"]["runs"]["c3d_0 (c3d_0_copy)"] == str(copy)
+    assert all(rep["scenes"][k]["mppi"]["success_rate"] == 1.0 for k in rep["scenes"])
