@@ -443,5 +443,5 @@ def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():
     assert defaults_for_kind("arm", 7).model.sharpness == defaults_for_kind("generic", 2).model.sharpness == 10.0
     from ntrl_core.checkpoint import load_checkpoint
 
-    model, meta = load_checkpoint("pretrained/maze_a/checkpoint.pt")  # trained before the field
+    model, meta = load_checkpoint("tests/data/maze_a_k10/checkpoint.pt")  # maze_a, trained before the field
     assert "sharpness" not in meta["run_config"]["model"] and model.metric.k == 10.0
