@@ -308,13 +308,10 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
     return total.mean(), logs
 
 
-def roadmap_loss(model: TimeField, qa: Tensor, qb: Tensor, t_graph: Tensor, ctx: Tensor | None = None,
-                 one_sided: bool = False) -> Tensor:
+def roadmap_loss(model: TimeField, qa: Tensor, qb: Tensor, t_graph: Tensor, ctx: Tensor | None = None) -> Tensor:
     """L_G = mean (T(qa, qb) - T_G)^2 over roadmap anchors: qa, qb (K, dof), T_G (K,)
-    (roadmap.py). No causality weight: the anchors' point is to fix the far levels.
-    one_sided: only T above T_G counts, since T_G bounds the true time from above."""
-    d = model(qa, qb, ctx) - t_graph
-    return (d.clamp(min=0.0) if one_sided else d).square().mean()
+    (roadmap.py). No causality weight: the anchors' point is to fix the far levels."""
+    return (model(qa, qb, ctx) - t_graph).square().mean()
 
 
 def mean_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,

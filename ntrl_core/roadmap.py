@@ -42,9 +42,6 @@ class RoadmapConfig:
     #: the loss term: weight * mean (T - T_G)^2 over ``pairs`` anchors per step and scene
     weight: float = 1.0
     pairs: int = 2000
-    #: penalise only T above T_G (an upper bound): a graph's stretch then cannot lift the field.
-    #: In 3D 20000 nodes sit 3-4 % above the truth, in the mazes 0.7-0.9 % (docs/RESULTS.md 3ae)
-    one_sided: bool = False
     seed: int = 0
 
 
@@ -121,9 +118,9 @@ ROADMAP_BUILDER = 1
 def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir: str | None = None,
                  cache_max_mb: float = 1024.0, progress: bool = False) -> Roadmap:
     """build_roadmap, from the sample cache when the same geometry, speed and graph settings were
-    built before (the loss term's weight, pairs and one_sided do not change the graph)."""
+    built before (the loss term's weight and pairs do not change the graph)."""
     key = {"builder": ROADMAP_BUILDER, "geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
-           "roadmap": {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs", "one_sided")}}
+           "roadmap": {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs")}}
 
     def build() -> dict[str, np.ndarray]:
         rm = build_roadmap(robot, speed, cfg, progress=progress)

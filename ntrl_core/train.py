@@ -262,7 +262,7 @@ def train(
                     if rm is not None:
                         qa, qb, tg = rm.draw(rc.pairs, gen)
                         if len(tg):  # (a nearly disconnected roadmap may draw none)
-                            lg = roadmap_loss(model, qa.to(device), qb.to(device), tg.to(device), ctx, rc.one_sided)
+                            lg = roadmap_loss(model, qa.to(device), qb.to(device), tg.to(device), ctx)
                             s_loss = s_loss + rc.weight * lg
                             s_parts["roadmap"] = lg.detach()
                     loss = loss + s_loss / len(datas)

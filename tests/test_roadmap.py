@@ -2,8 +2,6 @@
 cross obstacles, the cache, the settings it refuses, and its loss term in training."""
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -175,22 +173,6 @@ def test_roadmap_loss_is_the_mean_squared_gap():
     qa, qb = torch.zeros(4, 2), torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 0.0], [0.0, 4.0]])
     t = torch.tensor([1.0, 1.0, 1.0, 1.0])
     assert float(roadmap_loss(Half(), qa, qb, t)) == pytest.approx((0.25 + 0 + 0.25 + 1.0) / 4)
-    # one-sided: T_G bounds T from above, so the first pair (T 0.5 below its 1.0) costs nothing
-    assert float(roadmap_loss(Half(), qa, qb, t, one_sided=True)) == pytest.approx((0 + 0 + 0.25 + 1.0) / 4)
-
-
-def test_one_sided_anchors_are_a_setting_that_keeps_the_cached_graph(tmp_path, monkeypatch):
-    import ntrl_core.roadmap as roadmap
-
-    p = tmp_path / "c.yaml"
-    p.write_text("roadmap: {nodes: 600, neighbours: 12, sources: 8, one_sided: true}\n")
-    cfg = RunConfig.from_yaml(p).roadmap
-    assert cfg.one_sided is True and RoadmapConfig().one_sided is False
-    robot = PointRobot(Scene(2, [0, 0], [1, 1], [Boxes(np.array([[0.5, 0.5]]), np.array([[0.2, 0.2]]))]))
-    speed = SpeedField(robot, SpeedConfig(), "generic")
-    make_roadmap(robot, speed, cfg, str(tmp_path))
-    monkeypatch.setattr(roadmap, "build_roadmap", lambda *a, **k: pytest.fail("rebuilt for a loss setting"))
-    make_roadmap(robot, speed, dataclasses.replace(cfg, one_sided=False), str(tmp_path))
 
 
 def test_training_with_a_roadmap_fits_its_anchors_and_logs_the_term(tmp_path):
@@ -245,8 +227,7 @@ def test_several_scenes_train_each_against_its_own_roadmap(tmp_path, monkeypatch
         clouds.append(torch.as_tensor(scene.surface_samples(256, rng), dtype=torch.float32))
     seen = []
     real = tr.roadmap_loss
-    monkeypatch.setattr(tr, "roadmap_loss", lambda m, qa, qb, t, ctx, one_sided: seen.append((qa, ctx))
-                        or real(m, qa, qb, t, ctx, one_sided))
+    monkeypatch.setattr(tr, "roadmap_loss", lambda m, qa, qb, t, ctx: seen.append((qa, ctx)) or real(m, qa, qb, t, ctx))
     cfg = RunConfig()
     cfg.model = ModelConfig(n_freq=16, width=32, blocks=1, latent=64, point_cloud=True, tokens=8, token_dim=16)
     cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 3, 256, 2
