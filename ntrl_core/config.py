@@ -276,12 +276,13 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # with them, 1.5-2.0 % on all three mazes (docs/RESULTS.md 3n), and in 3D 150 epochs
         # reach 5-6 % where they reach 7-22 % without (docs/RESULTS.md 3o)
         cfg.roadmap = RoadmapConfig(nodes=20_000)
-    if kind == "maze":
+    if kind in ("maze", "c3d"):
         # the anchors at a quarter of the weight: lower than at 1.0 in seven of eight paired runs
         # over the three mazes, 0.07 points on average; 0.5 is level with it (maze_c prefers it)
         # and 0.1 worse (docs/RESULTS.md 3ac, 3ad). The causality weight scales the paper's terms,
-        # not the anchors, so the two together set their balance. 3D kinds keep 1.0: a one-seed
-        # probe was mixed (c3d_0 0.46 points lower at 0.25, indoor_0 0.36 higher; 3ad)
+        # not the anchors, so the two together set their balance. In c3d lower on every one of
+        # the five scenes and two seeds, by 0.5 points on average: there the roadmap sits 3-4 %
+        # above the truth and pulls the field up. Indoors 0.25 was higher on both plans (3ae)
         cfg.roadmap.weight = 0.25
     if kind == "arm":
         cfg.model.sigma = 0.2
