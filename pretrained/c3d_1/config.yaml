@@ -15,6 +15,7 @@ model:
   blocks: 2
   latent: 256
   scale: 0.2
+  sharpness: 10.0
   euclidean_prior: false
   point_cloud: false
   tokens: 64
@@ -27,9 +28,13 @@ loss:
   normal: true
   causality: true
   w_eikonal: 0.01
+  w_eikonal_end: null
   w_td: 0.003
   w_normal: 0.001
+  w_normal_end: null
   lambda_c: 0.5
+  lambda_c_end: null
+  causality_mean_one: false
   td_step: 0.02
   td_cost: path
   td_points: 5
@@ -78,6 +83,7 @@ train:
   eval_every: 50
   eval_grid: 48
   eval_ref_grid: 128
+  eval_goals: 10
   target_rel_error: null
   time_budget_s: null
   val_pairs: 0
@@ -85,11 +91,13 @@ train:
   priority_uniform: 0.5
   wall_speed_start: null
   wall_speed_until: 0.5
+  ema_decay: 0.9
+  snapshots: 0
 roadmap:
   nodes: 20000
   neighbours: 64
   sources: 512
   edge_samples: 9
-  weight: 1.0
+  weight: 0.25
   pairs: 2000
   seed: 0
