@@ -123,7 +123,10 @@ def main() -> int:
     for i, rd in enumerate(a.runs):
         run = Run.load(rd)
         # two runs of one scene (say, an old and a new field) must not overwrite each other's report
-        key = run.scene.name if run.scene.name not in report["scenes"] else f"{run.scene.name} ({Path(rd).name})"
+        key, n = run.scene.name, 1
+        while key in report["scenes"]:
+            n += 1
+            key = f"{run.scene.name} ({Path(rd).name})" if n == 2 else f"{run.scene.name} ({Path(rd).name}, {n})"
         report["meta"].setdefault("runs", {})[key] = str(rd)
         starts, goals = problems(run, a.problems, a.seed)
         scene_rep = {}

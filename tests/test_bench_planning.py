@@ -54,10 +54,10 @@ def test_two_runs_of_one_scene_are_both_reported(tmp_path, monkeypatch):
     copy = tmp_path / "c3d_0_copy"
     shutil.copytree(root / "pretrained" / "c3d_0", copy)
     out = tmp_path / "two.json"
-    monkeypatch.setattr(sys, "argv", ["bench_planning.py", str(root / "pretrained" / "c3d_0"), str(copy),
+    monkeypatch.setattr(sys, "argv", ["bench_planning.py", str(root / "pretrained" / "c3d_0"), str(copy), str(copy),
                                       "--problems", "2", "--planners", "mppi", "--threads", "1", "--json", str(out)])
     assert main() == 0
     rep = json.loads(out.read_text())
-    assert set(rep["scenes"]) == {"c3d_0", "c3d_0 (c3d_0_copy)"}
+    assert set(rep["scenes"]) == {"c3d_0", "c3d_0 (c3d_0_copy)", "c3d_0 (c3d_0_copy, 3)"}
     assert rep["meta"]["runs"]["c3d_0 (c3d_0_copy)"] == str(copy)
     assert all(rep["scenes"][k]["mppi"]["success_rate"] == 1.0 for k in rep["scenes"])

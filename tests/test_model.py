@@ -1,6 +1,7 @@
 """Time-field network: metric properties, input gradients (tangent path vs autograd vs finite
 differences), point-cloud conditioning."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -443,5 +444,6 @@ def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():
     assert defaults_for_kind("arm", 7).model.sharpness == defaults_for_kind("generic", 2).model.sharpness == 10.0
     from ntrl_core.checkpoint import load_checkpoint
 
-    model, meta = load_checkpoint("tests/data/maze_a_k10/checkpoint.pt")  # maze_a, trained before the field
+    old = Path(__file__).resolve().parent / "data" / "maze_a_k10" / "checkpoint.pt"
+    model, meta = load_checkpoint(old)  # maze_a's shipped field until 2026-12-24, trained before the field
     assert "sharpness" not in meta["run_config"]["model"] and model.metric.k == 10.0
