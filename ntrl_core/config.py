@@ -282,7 +282,7 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # and 0.1 worse (docs/RESULTS.md 3ac, 3ad). The causality weight scales the paper's terms,
         # not the anchors, so the two together set their balance. In c3d lower on every one of
         # the five scenes and two seeds, by 0.5 points on average: there the roadmap sits 3-4 %
-        # above the truth and pulls the field up. Indoors 0.25 was higher on both plans (3ae)
+        # above the truth and the field drifts up late. Indoors 0.25 was higher on both plans (3ae)
         cfg.roadmap.weight = 0.25
     if kind == "arm":
         cfg.model.sigma = 0.2
