@@ -171,10 +171,11 @@ class RunConfig:
         r = self.roadmap
         if not (isinstance(r.nodes, int) and r.nodes >= 0) or (r.nodes and not (
                 r.nodes > r.neighbours >= 1 and r.sources >= 1 and r.edge_samples >= 2 and r.pairs >= 1
-                and r.weight >= 0)):
+                and r.weight >= 0 and 0 <= r.stretch < 1)):
             raise ConfigError(f"roadmap.nodes must be an integer >= 0; with nodes, nodes > neighbours >= 1, "
-                              f"sources >= 1, edge_samples >= 2, pairs >= 1 and weight >= 0; got {r.nodes!r}, "
-                              f"{r.neighbours!r}, {r.sources!r}, {r.edge_samples!r}, {r.pairs!r}, {r.weight!r}")
+                              f"sources >= 1, edge_samples >= 2, pairs >= 1, weight >= 0 and stretch in [0, 1); "
+                              f"got {r.nodes!r}, {r.neighbours!r}, {r.sources!r}, {r.edge_samples!r}, {r.pairs!r}, "
+                              f"{r.weight!r}, {r.stretch!r}")
         t = self.train
         counts = {"epochs": (t.epochs, 1), "batch_size": (t.batch_size, 1), "steps_per_epoch": (t.steps_per_epoch, 1),
                   "eval_every": (t.eval_every, 0), "eval_grid": (t.eval_grid, 2)}

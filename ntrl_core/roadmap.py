@@ -43,6 +43,9 @@ class RoadmapConfig:
     #: the loss term: weight * mean (T - T_G)^2 over ``pairs`` anchors per step and scene
     weight: float = 1.0
     pairs: int = 2000
+    #: the graph's expected fraction above the truth: the anchors' targets are T_G / (1 + stretch).
+    #: A graph path is an upper bound, so unscaled anchors hold the field high (0: as built)
+    stretch: float = 0.0
     seed: int = 0
 
 
@@ -119,13 +122,15 @@ ROADMAP_BUILDER = 1
 def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir: str | None = None,
                  cache_max_mb: float = 1024.0, progress: bool = False) -> Roadmap:
     """build_roadmap, from the sample cache when the same geometry, speed and graph settings were
-    built before (the loss term's weight and pairs do not change the graph)."""
+    built before (the loss term's weight and pairs do not change the graph, and the stretch only
+    scales its times after the build)."""
     key = {"builder": ROADMAP_BUILDER, "geo": geometry_fingerprint(robot), "speed": asdict(speed.cfg),
-           "roadmap": {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs")}}
+           "roadmap": {k: v for k, v in asdict(cfg).items() if k not in ("weight", "pairs", "stretch")}}
 
     def build() -> dict[str, np.ndarray]:
         rm = build_roadmap(robot, speed, cfg, progress=progress)
         return {"nodes": rm.nodes.numpy(), "sources": rm.sources.numpy(), "times": rm.times.numpy()}
 
     z = cached_arrays("roadmap", key, ("nodes", "sources", "times"), build, cache_dir, cache_max_mb)
-    return Roadmap(z["nodes"], z["sources"], z["times"])
+    times = z["times"] if cfg.stretch == 0 else z["times"] / np.float32(1.0 + cfg.stretch)
+    return Roadmap(z["nodes"], z["sources"], times)

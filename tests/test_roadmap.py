@@ -142,6 +142,11 @@ def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path, monk
     assert len(builds) == 1 and entry.stat().st_mtime > 1e9
     assert len(list(tmp_path.glob("roadmap-*.npz"))) == 1
     assert torch.equal(r1.times, r2.times) and torch.equal(r1.nodes, r2.nodes)
+    # the stretch scales the cached graph's times, it builds no other graph
+    r4 = make_roadmap(robot, speed, RoadmapConfig(nodes=600, neighbours=8, sources=5, stretch=0.25), str(tmp_path))
+    assert len(builds) == 1 and len(list(tmp_path.glob("roadmap-*.npz"))) == 1
+    finite = torch.isfinite(r1.times)
+    assert torch.allclose(r4.times[finite] * 1.25, r1.times[finite]) and torch.isinf(r4.times[~finite]).all()
     make_roadmap(robot, speed, RoadmapConfig(nodes=600, neighbours=8, sources=5, seed=1), str(tmp_path))
     assert len(list(tmp_path.glob("roadmap-*.npz"))) == 2
     # a damaged entry is rebuilt, not trusted
@@ -157,7 +162,7 @@ def test_roadmaps_are_cached_by_geometry_speed_and_graph_settings(tmp_path, monk
 
 @pytest.mark.parametrize("text", ["nodes: -1", "nodes: 10\n  neighbours: 10", "nodes: 100\n  sources: 0",
                                   "nodes: 100\n  edge_samples: 1", "nodes: 100\n  weight: -1",
-                                  "nodes: 2.5"])
+                                  "nodes: 2.5", "nodes: 100\n  stretch: -0.1", "nodes: 100\n  stretch: 1.0"])
 def test_config_refuses_roadmaps_that_cannot_work(tmp_path, text):
     p = tmp_path / "c.yaml"
     p.write_text("roadmap:\n  " + text + "\n")
