@@ -285,6 +285,11 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # the five scenes and two seeds, by 0.5 points on average: there the roadmap sits 3-4 %
         # above the truth and the field drifts up late. Indoors 0.25 was higher on both plans (3ae)
         cfg.roadmap.weight = 0.25
+    if kind == "indoor":
+        # twice the neighbours: the graph sits 2.5 % above the truth, not 3.5-4 % (median, indoor_0),
+        # and the field was lower on all four indoor pairs (two plans, two seeds), 0.53 points on
+        # average; the graph builds in 19 s against 11 (docs/RESULTS.md 3ae)
+        cfg.roadmap.neighbours = 128
     if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1

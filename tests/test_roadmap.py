@@ -214,6 +214,9 @@ def test_measured_kinds_train_with_anchors_by_default_and_other_kinds_without():
     for kind in ("generic", "arm"):
         assert defaults_for_kind(kind, 3).roadmap.nodes == 0, kind
     assert RunConfig().roadmap.nodes == 0
+    # indoors the graph has twice the neighbours (RESULTS 3ae); the other kinds keep 64
+    assert defaults_for_kind("indoor", 3).roadmap.neighbours == 128
+    assert defaults_for_kind("maze", 2).roadmap.neighbours == defaults_for_kind("c3d", 3).roadmap.neighbours == 64
 
 
 def test_several_scenes_train_each_against_its_own_roadmap(tmp_path, monkeypatch):
