@@ -95,7 +95,7 @@ train:
   snapshots: 0
 roadmap:
   nodes: 20000
-  neighbours: 64
+  neighbours: 128
   sources: 512
   edge_samples: 9
   weight: 1.0
