@@ -263,11 +263,6 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # TD term carry T across a maze's corridors, and the Eikonal term's pull matters less
         # (to zero it cost maze_c 0.1, docs/RESULTS.md 3w; 3y)
         cfg.loss.w_eikonal_end = 3e-3
-        # a longer weight average: scored after the run on the last 100 epochs' weights
-        # (train.snapshots), 0.97 ends 0.03-0.05 points below 0.9 on each of seven maze runs and
-        # at or below 0.95; a constant 0.98 is worse on maze_c (docs/RESULTS.md 3z). Until
-        # epoch 291 the warm-up holds it lower. NTF loses from it (bench_maze keeps 0.9 there)
-        cfg.train.ema_decay = 0.97
         # ten minutes revisit 100k pairs some 70 times; 1M fresh ones (12 s to draw) ended 2 points
         # lower on two seeds each (docs/RESULTS.md 3g)
         cfg.samples.n_pairs = 1_000_000
@@ -285,6 +280,15 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # the five scenes and two seeds, by 0.5 points on average: there the roadmap sits 3-4 %
         # above the truth and the field drifts up late. Indoors 0.25 was higher on both plans (3ae)
         cfg.roadmap.weight = 0.25
+    if kind == "maze":
+        # the anchors' targets brought down to the truth: the graph's paths sit 0.55-0.77 %
+        # above fast marching on 1024 cells (maze_c, maze_b, maze_a), and with them the field
+        # sat 0.4 % high. Divided by 1.008, and with the point robots' 0.9 average (below 0.97
+        # on all six runs once the anchors are divided; without, 0.97 had been best, 3z), the
+        # fields were lower than at the former defaults on all six paired runs (three mazes,
+        # two seeds), 0.27 points on average (maze_a 1.06-1.12 -> 0.63-0.75 %); 1.012 was worse
+        # on maze_a (0.88 against 0.75) (docs/RESULTS.md 3af)
+        cfg.roadmap.stretch = 0.008
     if kind == "indoor":
         # twice the neighbours: the graph sits 2.5 % above the truth, not 3.5-4 % (median, indoor_0),
         # and the field was lower on all four indoor pairs (two plans, two seeds), 0.53 points on

@@ -34,8 +34,8 @@ from ntrl_core.train import train  # noqa: E402
 #: NTFields' own loss: ours' other terms off, and L_E at its constant weight (the mazes ease
 #: ours' since docs/RESULTS.md 3y; NTF and P-NTF stay as measured before)
 OFF = {"td": False, "normal": False, "causality": False, "w_eikonal_end": None}
-#: NTF's best weight average: longer ones cost it 0.01-0.07 points on maze_c, where ours
-#: gains from 0.97, the mazes' default since docs/RESULTS.md 3z
+#: NTF's best weight average: longer ones cost it 0.01-0.07 points on maze_c (docs/RESULTS.md
+#: 3z); the mazes' default again since 3af, kept explicit so that NTF's runs do not move with it
 NTF_EMA = {"ema_decay": 0.9}
 VARIANTS: dict[str, dict] = {
     "ours": {},
@@ -57,8 +57,9 @@ VARIANTS: dict[str, dict] = {
     "ours w_N=1e-3": {"loss": {"w_normal": 1e-3}},
     # the mazes' L_E weight eases from 0.01 to 0.003 since docs/RESULTS.md 3y; this keeps it at 0.01
     "ours w_E const": {"loss": {"w_eikonal_end": None}},
-    # the mazes' weight average is 0.97 since docs/RESULTS.md 3z; this keeps 0.9's
-    "ours ema 0.9": {"train": {"ema_decay": 0.9}},
+    # the mazes' weight average was 0.97 from docs/RESULTS.md 3z to 3af (0.9 since, with the
+    # anchors divided by the graph's stretch); this keeps 0.97's
+    "ours ema 0.97": {"train": {"ema_decay": 0.97}},
     # not in the paper: ours with T = |q_s - q_g| + D (learns open 3D space faster, RESULTS 3b)
     "ours +prior": {"model": {"euclidean_prior": True}},
     # not in the paper: ours with a TD step 2.5x the paper's (information travels further per step)

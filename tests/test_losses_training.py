@@ -305,7 +305,7 @@ def test_mazes_weigh_the_normal_term_at_a_fifth_ease_the_eikonal_one_average_lon
     restored = RunConfig.from_dict({"loss": {"w_normal": 1e-3, "w_eikonal_end": None}}, base=maze)
     assert restored.loss.w_normal == 1e-3 and restored.loss.w_eikonal_end is None
     assert restored.model.sharpness == 30.0  # the rest stays
-    assert maze.train.ema_decay == 0.97 and defaults_for_kind("c3d", 3).train.ema_decay == 0.9  # 3z
+    assert maze.train.ema_decay == defaults_for_kind("c3d", 3).train.ema_decay == 0.9  # 3af
     assert maze.roadmap.weight == defaults_for_kind("c3d", 3).roadmap.weight == 0.25  # 3ac, 3ae
     assert defaults_for_kind("indoor", 3).roadmap.weight == 1.0
 
