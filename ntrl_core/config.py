@@ -294,6 +294,13 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # and the field was lower on all four indoor pairs (two plans, two seeds), 0.53 points on
         # average; the graph builds in 19 s against 11 (docs/RESULTS.md 3ae)
         cfg.roadmap.neighbours = 128
+    if kind in ("c3d", "indoor"):
+        # the anchors divided by the graph's excess over fast marching on 256 cells (3ae: 3-4 %
+        # with 64 neighbours in c3d, 2.5 % with 128 indoors): lower on all seven scenes after
+        # 150 epochs, by 0.51 points on average (0.31-0.70), and falling to the last epoch,
+        # where all 24 undivided runs with 64 neighbours rose over the last third (3ae)
+        # (docs/RESULTS.md 3af)
+        cfg.roadmap.stretch = 0.03 if kind == "c3d" else 0.02
     if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1

@@ -6,9 +6,11 @@ an edge costs its length times the trapezoid mean of 1 / S* along it. Shortest p
 source nodes (Dijkstra) then give travel times T_G(source, node) with impassable obstacles.
 
 A path in the graph is a path in the scene, so T_G bounds the true travel time from above; in
-the mazes 20000 nodes with 64 neighbours put it 0.7-0.9 % above fast marching on 1024 cells
-(32 neighbours: 1.2 %); in 3D, 27 nodes a side, 3-4 % (128 neighbours: 1.5-2.7 %, docs/RESULTS.md
-3ae), where the field drifts up late in training. The Eikonal and TD terms tie T to its
+the mazes 20000 nodes with 64 neighbours put it 0.5-0.8 % above fast marching on 1024 cells
+(median per source, docs/RESULTS.md 3af; 32 neighbours: 1.2 %, 3n); in 3D, 27 nodes a side,
+3-4 % (128 neighbours: 1.5-2.7 %, 3ae). The field followed the anchors up; divided by that
+excess (RoadmapConfig.stretch) they gave lower fields on all six maze pairs and all seven 3D
+scenes measured (3af). The Eikonal and TD terms tie T to its
 neighbours only, and whole branches of a maze settle at the wrong level (docs/RESULTS.md 3k);
 these anchors tie distant points together directly (3n: 9.3 -> 1.5 % on maze_a in ten minutes).
 """

@@ -219,6 +219,8 @@ def test_measured_kinds_train_with_anchors_by_default_and_other_kinds_without():
     assert defaults_for_kind("maze", 2).roadmap.neighbours == defaults_for_kind("c3d", 3).roadmap.neighbours == 64
     # the mazes divide their anchors by the graph's measured excess (RESULTS 3af)
     assert defaults_for_kind("maze", 2).roadmap.stretch == 0.008 and RunConfig().roadmap.stretch == 0.0
+    assert (defaults_for_kind("c3d", 3).roadmap.stretch, defaults_for_kind("indoor", 3).roadmap.stretch) == (0.03, 0.02)
+    assert defaults_for_kind("generic", 3).roadmap.stretch == defaults_for_kind("arm", 7).roadmap.stretch == 0.0
 
 
 def test_several_scenes_train_each_against_its_own_roadmap(tmp_path, monkeypatch):
