@@ -100,4 +100,5 @@ roadmap:
   edge_samples: 9
   weight: 0.25
   pairs: 2000
+  stretch: 0.03
   seed: 0

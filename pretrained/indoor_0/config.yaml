@@ -100,4 +100,5 @@ roadmap:
   edge_samples: 9
   weight: 1.0
   pairs: 2000
+  stretch: 0.02
   seed: 0

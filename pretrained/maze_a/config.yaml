@@ -34,6 +34,7 @@ loss:
   w_normal_end: null
   lambda_c: 0.5
   lambda_c_end: null
+  causality_mean_one: false
   td_step: 0.02
   td_cost: path
   td_points: 5
@@ -90,7 +91,7 @@ train:
   priority_uniform: 0.5
   wall_speed_start: null
   wall_speed_until: 0.5
-  ema_decay: 0.97
+  ema_decay: 0.9
   snapshots: 100
 roadmap:
   nodes: 20000
@@ -99,4 +100,5 @@ roadmap:
   edge_samples: 9
   weight: 0.25
   pairs: 2000
+  stretch: 0.008
   seed: 0

@@ -1,0 +1,3 @@
+train: {epochs: 250, eval_every: 50, eval_grid: 128, eval_ref_grid: 1024, threads: 1, eval_goals: 10, snapshots: 100}
+roadmap: {nodes: 20000, neighbours: 64, weight: 0.25, stretch: 0.0055}
+model: {sharpness: 30}
