@@ -281,9 +281,9 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # above the truth and the field drifts up late. Indoors 0.25 was higher on both plans (3ae)
         cfg.roadmap.weight = 0.25
     if kind == "maze":
-        # the anchors' targets brought down to the truth: the graph's paths sit 0.55-0.77 %
-        # above fast marching on 1024 cells (maze_c, maze_b, maze_a), and with them the field
-        # sat 0.4 % high. Divided by 1.008, and with the point robots' 0.9 average (below 0.97
+        # the anchors' targets brought down to the truth: the graph's paths sit 0.5-0.8 % above
+        # fast marching on 1024 cells (medians per source; maze_c lowest, maze_a highest), and
+        # with them the field sat 0.4 % high. Divided by 1.008, and with the point robots' 0.9 average (below 0.97
         # on all six runs once the anchors are divided; without, 0.97 had been best, 3z), the
         # fields were lower than at the former defaults on all six paired runs (three mazes,
         # two seeds), 0.27 points on average (maze_a 1.06-1.12 -> 0.63-0.75 %); 1.012 was worse
