@@ -270,37 +270,30 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # anchors from a roadmap of the free space: the local terms alone leave whole branches
         # at the wrong level (maze_a 9.3 % after ten minutes against converged fast marching);
         # with them, 1.5-2.0 % on all three mazes (docs/RESULTS.md 3n), and in 3D 150 epochs
-        # reach 5-6 % where they reach 7-22 % without (docs/RESULTS.md 3o)
-        cfg.roadmap = RoadmapConfig(nodes=20_000)
+        # reach 5-6 % where they reach 7-22 % without (docs/RESULTS.md 3o).
+        # Indoors twice the neighbours: the graph sits 2.5 % above the truth, not 3.5-4 %
+        # (median, indoor_0), and the field was lower on all four indoor pairs (two plans, two
+        # seeds), 0.53 points on average; the graph builds in 19 s against 11 (3ae).
+        # A graph path is a path, so the anchors sit above the truth and the field followed
+        # them up; their targets are divided by the graph's measured excess (3af): 0.5-0.8 % in
+        # the mazes against fast marching on 1024 cells (medians per source), 3-4 % in c3d and
+        # 2.5 % indoors against 256 cells (3ae). Mazes at 1.008, with the point robots' 0.9
+        # average (below 0.97 on all six runs once the anchors are divided; without, 0.97 had
+        # been best, 3z): lower than the former defaults on all six paired runs (three mazes,
+        # two seeds), 0.27 points on average; 1.012 was worse on maze_a (0.88 against 0.75).
+        # c3d at 1.03, indoors at 1.02: lower on all seven scenes after 150 epochs, 0.51 points
+        # on average, and falling to the last epoch, where all 24 undivided runs with 64
+        # neighbours rose over the last third (3ae)
+        cfg.roadmap = RoadmapConfig(nodes=20_000, neighbours=128 if kind == "indoor" else 64,
+                                    stretch={"maze": 0.008, "c3d": 0.03, "indoor": 0.02}[kind])
     if kind in ("maze", "c3d"):
         # the anchors at a quarter of the weight: lower than at 1.0 in seven of eight paired runs
         # over the three mazes, 0.07 points on average; 0.5 is level with it (maze_c prefers it)
         # and 0.1 worse (docs/RESULTS.md 3ac, 3ad). The causality weight scales the paper's terms,
         # not the anchors, so the two together set their balance. In c3d lower on every one of
-        # the five scenes and two seeds, by 0.5 points on average: there the roadmap sits 3-4 %
-        # above the truth and the field drifts up late. Indoors 0.25 was higher on both plans (3ae)
+        # the five scenes and two seeds, by 0.5 points on average, measured with the anchors
+        # undivided. Indoors 0.25 was higher on both plans (3ae)
         cfg.roadmap.weight = 0.25
-    if kind == "maze":
-        # the anchors' targets brought down to the truth: the graph's paths sit 0.5-0.8 % above
-        # fast marching on 1024 cells (medians per source; maze_c lowest, maze_a highest), and
-        # with them the field sat 0.4 % high. Divided by 1.008, and with the point robots' 0.9 average (below 0.97
-        # on all six runs once the anchors are divided; without, 0.97 had been best, 3z), the
-        # fields were lower than at the former defaults on all six paired runs (three mazes,
-        # two seeds), 0.27 points on average (maze_a 1.06-1.12 -> 0.63-0.75 %); 1.012 was worse
-        # on maze_a (0.88 against 0.75) (docs/RESULTS.md 3af)
-        cfg.roadmap.stretch = 0.008
-    if kind == "indoor":
-        # twice the neighbours: the graph sits 2.5 % above the truth, not 3.5-4 % (median, indoor_0),
-        # and the field was lower on all four indoor pairs (two plans, two seeds), 0.53 points on
-        # average; the graph builds in 19 s against 11 (docs/RESULTS.md 3ae)
-        cfg.roadmap.neighbours = 128
-    if kind in ("c3d", "indoor"):
-        # the anchors divided by the graph's excess over fast marching on 256 cells (3ae: 3-4 %
-        # with 64 neighbours in c3d, 2.5 % with 128 indoors): lower on all seven scenes after
-        # 150 epochs, by 0.51 points on average (0.31-0.70), and falling to the last epoch,
-        # where all 24 undivided runs with 64 neighbours rose over the last third (3ae)
-        # (docs/RESULTS.md 3af)
-        cfg.roadmap.stretch = 0.03 if kind == "c3d" else 0.02
     if kind == "arm":
         cfg.model.sigma = 0.2
         cfg.model.scale = 0.1

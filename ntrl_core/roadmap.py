@@ -10,9 +10,9 @@ the mazes 20000 nodes with 64 neighbours put it 0.5-0.8 % above fast marching on
 (median per source, docs/RESULTS.md 3af; 32 neighbours: 1.2 %, 3n); in 3D, 27 nodes a side,
 3-4 % (128 neighbours: 1.5-2.7 %, 3ae). The field followed the anchors up; divided by that
 excess (RoadmapConfig.stretch) they gave lower fields on all six maze pairs and all seven 3D
-scenes measured (3af). The Eikonal and TD terms tie T to its
-neighbours only, and whole branches of a maze settle at the wrong level (docs/RESULTS.md 3k);
-these anchors tie distant points together directly (3n: 9.3 -> 1.5 % on maze_a in ten minutes).
+scenes measured (3af). The Eikonal and TD terms tie T to its neighbours only, and whole
+branches of a maze settle at the wrong level (docs/RESULTS.md 3k); these anchors tie distant
+points together directly (3n: 9.3 -> 1.5 % on maze_a in ten minutes).
 """
 from __future__ import annotations
 
@@ -77,7 +77,8 @@ class Roadmap:
 
 def build_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, chunk: int = 50_000,
                   progress: bool = False) -> Roadmap:
-    """The roadmap of ``cfg`` (nodes > 0) over robot's free space, S* from ``speed``. progress: a
+    """The roadmap of ``cfg`` (nodes > 0) over robot's free space, S* from ``speed``, with the
+    graph's own times (``cfg.stretch`` is applied by make_roadmap, which training uses). progress: a
     bar over the edge checks (15 s for a maze's default roadmap on a quiet 2-core CPU, RESULTS 3o)."""
     if cfg.nodes <= cfg.neighbours or cfg.edge_samples < 2 or cfg.sources < 1:
         raise ValueError("roadmap: need nodes > neighbours, edge_samples >= 2 and sources >= 1")
@@ -134,5 +135,4 @@ def make_roadmap(robot: Robot, speed: SpeedField, cfg: RoadmapConfig, cache_dir:
         return {"nodes": rm.nodes.numpy(), "sources": rm.sources.numpy(), "times": rm.times.numpy()}
 
     z = cached_arrays("roadmap", key, ("nodes", "sources", "times"), build, cache_dir, cache_max_mb)
-    times = z["times"] if cfg.stretch == 0 else z["times"] / np.float32(1.0 + cfg.stretch)
-    return Roadmap(z["nodes"], z["sources"], times)
+    return Roadmap(z["nodes"], z["sources"], z["times"] / np.float32(1.0 + cfg.stretch))
