@@ -73,6 +73,8 @@ class Run:
     compiled_grad: Callable | None = None
     #: planners that plan / plan_batch made, by name (made once: each holds a copy of the field)
     _planners: dict = field(default_factory=dict, repr=False)
+    #: (model, its encoding of the scene's cloud): context() encodes once per model, not per call
+    _context: tuple | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
@@ -103,12 +105,17 @@ class Run:
 
     def context(self) -> Tensor | None:
         """What the model is conditioned on: its encoding of the scene's surface samples for a
-        point-cloud model, None for the others (the ``ctx`` of every field evaluation)."""
+        point-cloud model, None for the others (the ``ctx`` of every field evaluation). Encoded
+        once for the run's model, on its device, and reused."""
         if self.model.encoder is None:
             return None
-        cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32)
-        with torch.no_grad():
-            return self.model.encode_cloud(cloud)
+        if self._context is None or self._context[0] is not self.model:
+            dev = next(self.model.parameters()).device
+            cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32,
+                                    device=dev)
+            with torch.no_grad():
+                self._context = (self.model, self.model.encode_cloud(cloud))
+        return self._context[1]
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and

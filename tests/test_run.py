@@ -88,3 +88,35 @@ def test_a_cloud_conditioned_run_is_evaluated_on_its_own_scene(maze):
     # the conditioning moves this field, so a travel_time that lost or replaced it would differ
     assert abs(float(want[0]) - float(model(qs, qg, torch.zeros_like(ctx))[0]) * maze.scene.scale) > 0.1
     np.testing.assert_allclose(run.travel_time(s, g), want, rtol=1e-5)
+
+
+def test_a_cloud_conditioned_run_encodes_its_cloud_once_per_model(maze, monkeypatch):
+    """Run.context() is computed once and reused (travel_time and every planner made ask for
+    it); a run given another model encodes again, for that model."""
+    import dataclasses
+
+    import torch
+
+    from ntrl_core.model.timefield import ModelConfig, TimeField
+
+    cfg = ModelConfig(point_cloud=True, tokens=8, token_dim=16, width=32, blocks=1, n_freq=16)
+    torch.manual_seed(0)
+    run = dataclasses.replace(maze, model=TimeField(2, cfg), _planners={})
+    calls = []
+    sample = type(maze.scene).surface_samples
+    monkeypatch.setattr(type(maze.scene), "surface_samples", lambda self, *a: calls.append(1) or sample(self, *a))
+    ctx = run.context()
+    assert run.context() is ctx and run.cost_to_go().ctx is ctx
+    run.travel_time([[1.5, 1.5]], [[8.5, 8.5]])
+    assert len(calls) == 1
+    other = TimeField(2, cfg)
+    with torch.no_grad():
+        for p in other.encoder.parameters():  # a fresh encoder may encode alike: make it differ
+            p.normal_()
+    run.model = other
+    ctx2 = run.context()
+    assert len(calls) == 2 and not torch.equal(ctx2, ctx)
+    with torch.no_grad():
+        want = other.encode_cloud(torch.as_tensor(maze.scene.surface_samples(4096, np.random.default_rng(0)),
+                                                  dtype=torch.float32))
+    torch.testing.assert_close(ctx2, want)
