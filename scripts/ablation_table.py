@@ -1,13 +1,14 @@
 """The maze ablation table, from scripts/diag_weight_average.py's scores of many seeds.
 
 Runs are named MAZE_VARIANT_sSEED (e.g. maze_c_noN_s3). Each is read at the average its
-training keeps: --average (the mazes' ema0.97) unless --keep names another for its variant
-(NTF keeps 0.9: --keep ntf=ema0.9). Per maze and variant the table gives each seed's relative
+training keeps: --average (the mazes' ema0.9; runs before docs/RESULTS.md 3af kept ema0.97,
+so read them with --average ema0.97 --keep ntf=ema0.9) unless --keep names another for its
+variant. Per maze and variant the table gives each seed's relative
 error (%), the mean and standard deviation over seeds, and against the baseline variant the
 paired difference on the seeds both have (mean, its standard error, and on how many of them
 the baseline is ahead). A later score of the same run replaces an earlier one.
 
-    python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json --keep ntf=ema0.9 \
+    python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json --average ema0.97 --keep ntf=ema0.9 \
         [--value maze_c_ntf_s2=1.341] [--json OUT.json] [--plot FIG.png]
 
 --suffix SUFFIX reads one protocol's runs out of files that hold several: variants named
@@ -155,7 +156,7 @@ def plot(rows: list[dict], baseline: str, out: str | Path, order: list[str] | No
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scores", nargs="+", help="JSON files of scripts/diag_weight_average.py")
-    ap.add_argument("--average", default="ema0.97", help="the score read for each run (default ema0.97)")
+    ap.add_argument("--average", default="ema0.9", help="the score read for each run (default ema0.9)")
     ap.add_argument("--keep", nargs="*", default=[], metavar="VARIANT=AVERAGE",
                     help="another average for a variant, e.g. ntf=ema0.9")
     ap.add_argument("--value", nargs="*", default=[], metavar="RUN=PERCENT",
