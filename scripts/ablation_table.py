@@ -146,7 +146,7 @@ def plot(rows: list[dict], baseline: str, out: str | Path, order: list[str] | No
     vals = [v for r in rows for v in r["seeds"].values()]
     lo, hi = 0.95 * min(vals), 1.05 * max(vals)
     for ax in axs[0]:  # shared: set once the data's range is known, ticks inside it only
-        ax.set_yticks([t for t in (1, 1.2, 1.5, 2, 3, 5, 8) if lo <= t <= hi])
+        ax.set_yticks([t for t in (0.5, 0.6, 0.8, 1, 1.2, 1.5, 2, 3, 5, 8) if lo <= t <= hi])
         ax.set_ylim(lo, hi)
     axs[0][0].set_ylabel("relative error against fast marching (%)")
     fig.savefig(out, dpi=110)

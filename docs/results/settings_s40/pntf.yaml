@@ -1,0 +1,4 @@
+train: {epochs: 250, eval_every: 50, eval_grid: 128, eval_ref_grid: 1024, threads: 1, eval_goals: 10, snapshots: 100}
+roadmap: {weight: 1.0}
+model: {kind: ntf}
+loss: {td: false, normal: false, causality: false, w_eikonal_end: null, viscosity: 0.001}
