@@ -73,7 +73,7 @@ class Run:
     compiled_grad: Callable | None = None
     #: planners that plan / plan_batch made, by name (made once: each holds a copy of the field)
     _planners: dict = field(default_factory=dict, repr=False)
-    #: (model, its encoding of the scene's cloud): context() encodes once per model, not per call
+    #: (model, its encoding of the scene's cloud): context() encodes once per model and device
     _context: tuple | None = field(default=None, repr=False, compare=False)
 
     @classmethod
@@ -106,11 +106,11 @@ class Run:
     def context(self) -> Tensor | None:
         """What the model is conditioned on: its encoding of the scene's surface samples for a
         point-cloud model, None for the others (the ``ctx`` of every field evaluation). Encoded
-        once for the run's model, on its device, and reused."""
+        once for the run's model, on its device, and reused (encoded again after it moves)."""
         if self.model.encoder is None:
             return None
-        if self._context is None or self._context[0] is not self.model:
-            dev = next(self.model.parameters()).device
+        dev = next(self.model.parameters()).device
+        if self._context is None or self._context[0] is not self.model or self._context[1].device != dev:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32,
                                     device=dev)
             with torch.no_grad():

@@ -92,7 +92,8 @@ def test_a_cloud_conditioned_run_is_evaluated_on_its_own_scene(maze):
 
 def test_a_cloud_conditioned_run_encodes_its_cloud_once_per_model(maze, monkeypatch):
     """Run.context() is computed once and reused (travel_time and every planner made ask for
-    it); a run given another model encodes again, for that model."""
+    it); a run given another model encodes again, for that model, and so does a model moved to
+    another device in place."""
     import dataclasses
 
     import torch
@@ -120,3 +121,9 @@ def test_a_cloud_conditioned_run_encodes_its_cloud_once_per_model(maze, monkeypa
         want = other.encode_cloud(torch.as_tensor(maze.scene.surface_samples(4096, np.random.default_rng(0)),
                                                   dtype=torch.float32))
     torch.testing.assert_close(ctx2, want)
+    # the model moved in place after encoding (CI has no GPU: the cached encoding moves instead)
+    run._context = (other, ctx2.to("meta"))
+    n = len(calls)
+    ctx3 = run.context()
+    assert len(calls) == n + 1 and ctx3.device == ctx2.device
+    torch.testing.assert_close(ctx3, want)
