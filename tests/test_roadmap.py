@@ -207,6 +207,32 @@ def test_training_with_a_roadmap_fits_its_anchors_and_logs_the_term(tmp_path):
     assert rel < 0.15 and rel < 0.7 * rel_plain, (rel, rel_plain)
 
 
+def test_training_fits_the_anchors_at_the_graph_times_divided_by_one_plus_the_stretch(tmp_path, monkeypatch):
+    """The stretch reaches training: the same seed draws the same anchors, their targets scaled."""
+    import ntrl_core.train as train_mod
+
+    robot, speed = _free(0.05)
+    cfg = RunConfig()
+    cfg.model = ModelConfig(n_freq=8, width=16, blocks=1, latent=16)
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.steps_per_epoch = 1, 64, 2
+    cfg.samples = SampleConfig(n_pairs=500, cache_dir=str(tmp_path))
+    seen = []
+    real = train_mod.roadmap_loss
+    monkeypatch.setattr(train_mod, "roadmap_loss", lambda m, qa, qb, tg, ctx: seen.append((qa, qb, tg)) or
+                        real(m, qa, qb, tg, ctx))
+    samples = make_samples(robot, speed, cfg.samples)
+    draws = {}
+    for stretch in (0.0, 0.25):
+        cfg.roadmap = RoadmapConfig(nodes=200, neighbours=8, sources=5, pairs=32, weight=1.0, stretch=stretch)
+        seen.clear()
+        train(robot, samples, cfg, tmp_path / f"run{stretch}", progress=False, speed=speed)
+        draws[stretch] = [tuple(x.clone() for x in d) for d in seen]
+    assert len(draws[0.0]) == len(draws[0.25]) == 2
+    for (qa, qb, tg), (qa2, qb2, tg2) in zip(draws[0.0], draws[0.25], strict=True):
+        assert torch.equal(qa, qa2) and torch.equal(qb, qb2)
+        torch.testing.assert_close(tg2, tg / 1.25)
+
+
 def test_measured_kinds_train_with_anchors_by_default_and_other_kinds_without():
     assert defaults_for_kind("maze", 2).roadmap.nodes == 20_000
     for kind in ("c3d", "indoor"):
