@@ -73,7 +73,9 @@ class Run:
     compiled_grad: Callable | None = None
     #: planners that plan / plan_batch made, by name (made once: each holds a copy of the field)
     _planners: dict = field(default_factory=dict, repr=False)
-    #: (model, its encoding of the scene's cloud): context() encodes once per model and device
+    #: (model, its stamp) the planners in _planners were made for
+    _planners_for: tuple | None = field(default=None, repr=False, compare=False)
+    #: (model, its stamp, its encoding of the scene's cloud): context() encodes once per field
     _context: tuple | None = field(default=None, repr=False, compare=False)
 
     @classmethod
@@ -106,16 +108,24 @@ class Run:
     def context(self) -> Tensor | None:
         """What the model is conditioned on: its encoding of the scene's surface samples for a
         point-cloud model, None for the others (the ``ctx`` of every field evaluation). Encoded
-        once for the run's model, on its device, and reused (encoded again after it moves)."""
+        once for the run's model, on its device, and reused (encoded again after it moves or its
+        weights change)."""
         if self.model.encoder is None:
             return None
-        dev = next(self.model.parameters()).device
-        if self._context is None or self._context[0] is not self.model or self._context[1].device != dev:
+        stamp = self._stamp()
+        if self._context is None or self._context[0] is not self.model or self._context[1] != stamp:
             cloud = torch.as_tensor(self.scene.surface_samples(4096, np.random.default_rng(0)), dtype=torch.float32,
-                                    device=dev)
+                                    device=stamp[0])
             with torch.no_grad():
-                self._context = (self.model, self.model.encode_cloud(cloud))
-        return self._context[1]
+                self._context = (self.model, stamp, self.model.encode_cloud(cloud))
+        return self._context[2]
+
+    def _stamp(self) -> tuple:
+        """The model's device and its parameters' version counters: what a cached encoding or
+        planner was made from. Moving the model changes the first; training it or loading
+        weights into it (in place) the second."""
+        params = list(self.model.parameters())
+        return (params[0].device, tuple(p._version for p in params))
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and
@@ -183,6 +193,12 @@ class Run:
         path (first = start, last = goal) and length are in scene units; its ``info`` is as the
         planner reported it (unit box). A start or goal out of bounds or in collision fails its
         own problem with an error, not the batch."""
+        stamp = self._stamp()
+        if self._planners_for is None or self._planners_for[0] is not self.model or self._planners_for[1] != stamp:
+            # each holds the field it was made from: the model object, its device and a cloud
+            # model's encoding (a plain model's numpy copy notices new weights by itself)
+            self._planners.clear()
+            self._planners_for = (self.model, stamp)
         if planner not in self._planners:
             self._planners[planner] = self.planner(planner)
         s, g = self._unit(starts, "starts"), self._unit(goals, "goals")

@@ -122,8 +122,40 @@ def test_a_cloud_conditioned_run_encodes_its_cloud_once_per_model(maze, monkeypa
                                                   dtype=torch.float32))
     torch.testing.assert_close(ctx2, want)
     # the model moved in place after encoding (CI has no GPU: the cached encoding moves instead)
-    run._context = (other, ctx2.to("meta"))
+    run._context = (other, (torch.device("meta"), *run._context[1][1:]), ctx2.to("meta"))
     n = len(calls)
     ctx3 = run.context()
     assert len(calls) == n + 1 and ctx3.device == ctx2.device
     torch.testing.assert_close(ctx3, want)
+    # new weights loaded into the same model (as training or load_state_dict do): encoded anew
+    state = {k: v + 0.1 if k.startswith("encoder.") else v for k, v in other.state_dict().items()}
+    other.load_state_dict(state)
+    ctx4 = run.context()
+    assert len(calls) == n + 2 and not torch.equal(ctx4, ctx3)
+    assert run.context() is ctx4 and len(calls) == n + 2
+
+
+def test_plan_batch_makes_its_planners_again_for_a_new_model_or_new_weights(maze):
+    """plan_batch's planners each hold a copy of the field: a run given another model, or whose
+    model's weights changed in place, must not plan on the old field."""
+    import dataclasses
+
+    import torch
+
+    run = dataclasses.replace(maze, _planners={}, _planners_for=None)
+    s, g = np.array([1.5, 1.5]), np.array([8.5, 8.5])
+    first = run.plan(s, g, planner="gradient")
+    made = run._planners["gradient"]
+    assert run.plan(s, g, planner="gradient").success and run._planners["gradient"] is made
+    model = type(maze.model)(maze.model.dof, maze.model.cfg)
+    model.load_state_dict(maze.model.state_dict())
+    run.model = model
+    assert np.allclose(run.plan(s, g, planner="gradient").path, first.path)  # same weights, same path
+    assert run._planners["gradient"] is not made
+    made = run._planners["gradient"]
+    with torch.no_grad():
+        for p in model.parameters():
+            p.mul_(0.5)  # a different field of the same model
+    second = run.plan(s, g, planner="gradient")
+    assert run._planners["gradient"] is not made
+    assert not np.allclose(second.length, first.length)
