@@ -30,7 +30,7 @@ from pathlib import Path
 
 #: the paper's names for the variants' run names, for the figure
 LABELS = {"noE": "-L_E", "noTD": "-L_TD", "noN": "-L_N", "noC": "-L_C", "ntf": "NTF", "pntf": "P-NTF",
-          "deepnorm": "DN", "mrn": "MRN", "iqe": "IQE", "pqe": "PQE", "euclidean": "Euclidean"}
+          "deepnorm": "DN", "mrn": "MRN", "iqe": "IQE", "pqe": "PQE", "euclidean": "Euclidean", "wn5e5": "L_N x 1/4"}
 NAME = re.compile(r"^(?P<maze>.+?)_(?P<variant>[A-Za-z0-9]+)_s(?P<seed>\d+)$")
 
 
