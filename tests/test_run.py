@@ -136,11 +136,17 @@ def test_a_cloud_conditioned_run_encodes_its_cloud_once_per_model(maze, monkeypa
 
 
 def test_plan_batch_makes_its_planners_again_for_a_new_model_or_new_weights(maze):
-    """plan_batch's planners each hold a copy of the field: a run given another model, or whose
-    model's weights changed in place, must not plan on the old field."""
+    """plan_batch's planners hold the field they were made from: a run given another model, or
+    whose model's weights changed in place, plans as a planner made afresh on it would."""
     import dataclasses
 
     import torch
+
+    def nudge(model, seed):  # a nearby field that still solves the problem, by another path
+        g = torch.Generator().manual_seed(seed)
+        with torch.no_grad():
+            for p in model.parameters():
+                p.mul_(1 + 0.01 * torch.randn(p.shape, generator=g))
 
     run = dataclasses.replace(maze, _planners={}, _planners_for=None)
     s, g = np.array([1.5, 1.5]), np.array([8.5, 8.5])
@@ -149,13 +155,13 @@ def test_plan_batch_makes_its_planners_again_for_a_new_model_or_new_weights(maze
     assert run.plan(s, g, planner="gradient").success and run._planners["gradient"] is made
     model = type(maze.model)(maze.model.dof, maze.model.cfg)
     model.load_state_dict(maze.model.state_dict())
+    nudge(model, 0)
     run.model = model
-    assert np.allclose(run.plan(s, g, planner="gradient").path, first.path)  # same weights, same path
-    assert run._planners["gradient"] is not made
-    made = run._planners["gradient"]
-    with torch.no_grad():
-        for p in model.parameters():
-            p.mul_(0.5)  # a different field of the same model
-    second = run.plan(s, g, planner="gradient")
-    assert run._planners["gradient"] is not made
-    assert not np.allclose(second.length, first.length)
+    for _ in range(2):  # another model, then new weights in the same model
+        got = run.plan(s, g, planner="gradient")
+        fresh = run.planner("gradient").plan(run.scene.to_unit(s), run.scene.to_unit(g))
+        assert got.success and fresh.success
+        np.testing.assert_allclose(run.scene.to_unit(got.path), fresh.path, atol=1e-9)
+        assert not np.isclose(got.length, first.length)
+        first = got
+        nudge(model, 1)
