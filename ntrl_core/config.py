@@ -257,7 +257,7 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # 0.07); the term's pull across narrow corridors costs more than it aligns there
         # (docs/RESULTS.md 3x). Kept on with the divided anchors so far: dropping it was 0.023
         # points lower over twelve paired runs (1.8 standard errors, 3ah), 0.030 over thirteen
-        # (2.2, all of it maze_c; level on maze_a), past the rule for dropping it (3ai)
+        # (2.2, all of it maze_c; level on maze_a), past the rule for dropping it (3ai).
         # 3D kinds keep 1e-3 (not measured)
         cfg.loss.w_normal = 2e-4
         # L_E's weight eased from 0.01 to 0.003 along the cosine: lower on maze_a (three seeds,

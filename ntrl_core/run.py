@@ -23,6 +23,7 @@ from torch import Tensor
 
 from .checkpoint import load_checkpoint
 from .config import RunConfig
+from .model.numpy_field import weights_version
 from .model.timefield import FieldCostToGo, TimeField, field_time_and_grad
 from .planners.base import Planner, PlanResult
 from .robot import PointRobot
@@ -77,6 +78,8 @@ class Run:
     _planners_for: tuple | None = field(default=None, repr=False, compare=False)
     #: (model, its stamp, its encoding of the scene's cloud): context() encodes once per field
     _context: tuple | None = field(default=None, repr=False, compare=False)
+    #: the model's modules, listed once per model for _stamp (walking the tree costs 0.09 ms)
+    _modules: list | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
@@ -121,11 +124,12 @@ class Run:
         return self._context[2]
 
     def _stamp(self) -> tuple:
-        """The model's device and its parameters' version counters: what a cached encoding or
-        planner was made from. Moving the model changes the first; training it or loading
-        weights into it (in place) the second."""
-        params = list(self.model.parameters())
-        return (params[0].device, tuple(p._version for p in params))
+        """The model's device and its weights' version (numpy_field.weights_version): what a
+        cached encoding or planner was made from. Moving the model changes the first; training
+        it or loading weights into it (in place) the second."""
+        if self._modules is None or self._modules[0] is not self.model:
+            self._modules = list(self.model.modules())
+        return (next(self.model.parameters()).device, weights_version(self._modules))
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and

@@ -40,7 +40,7 @@ def _blas() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def _weights_version(modules: list[nn.Module]) -> int:
+def weights_version(modules: list[nn.Module]) -> int:
     """Changes whenever a parameter or buffer of these modules is updated in place (optimiser
     steps, load_state_dict) or replaced. modules: the model's, listed once (walking the module
     tree on every plan cost 0.09 ms, its tensors' versions 0.005)."""
@@ -91,7 +91,7 @@ class NumpyField:
     def __init__(self, model: TimeField) -> None:
         tr = model.trunk
         self._modules = list(model.modules())
-        self.version = _weights_version(self._modules)
+        self.version = weights_version(self._modules)
         self.dof = model.dof
         self.B = model.fourier.B.detach().cpu().float().numpy().copy()  # (dof, n_freq)
         self.grid = None if model.grid is None else _Grid(model.grid)
@@ -121,7 +121,7 @@ class NumpyField:
 
     def stale(self, model: TimeField) -> bool:
         """The copy no longer matches model: another model, or its weights changed since."""
-        return model is not self._modules[0] or _weights_version(self._modules) != self.version
+        return model is not self._modules[0] or weights_version(self._modules) != self.version
 
     @contextmanager
     def one_blas_thread(self) -> Iterator[None]:
