@@ -23,7 +23,7 @@ from torch import Tensor
 
 from .checkpoint import load_checkpoint
 from .config import RunConfig
-from .model.numpy_field import weights_version
+from .model.numpy_field import WeightsWatch
 from .model.timefield import FieldCostToGo, TimeField, field_time_and_grad
 from .planners.base import Planner, PlanResult
 from .robot import PointRobot
@@ -78,8 +78,8 @@ class Run:
     _planners_for: tuple | None = field(default=None, repr=False, compare=False)
     #: (model, its stamp, its encoding of the scene's cloud): context() encodes once per field
     _context: tuple | None = field(default=None, repr=False, compare=False)
-    #: the model's modules, listed once per model for _stamp (walking the tree costs 0.09 ms)
-    _modules: list | None = field(default=None, repr=False, compare=False)
+    #: what _stamp reads the model's weights' version from (made again for another model)
+    _watch: WeightsWatch | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str = "cpu") -> Run:
@@ -124,12 +124,12 @@ class Run:
         return self._context[2]
 
     def _stamp(self) -> tuple:
-        """The model's device and its weights' version (numpy_field.weights_version): what a
+        """The model's device and its weights' version (numpy_field.WeightsWatch): what a
         cached encoding or planner was made from. Moving the model changes the first; training
-        it or loading weights into it (in place) the second."""
-        if self._modules is None or self._modules[0] is not self.model:
-            self._modules = list(self.model.modules())
-        return (next(self.model.parameters()).device, weights_version(self._modules))
+        it or loading weights into it (in place), or swapping one of its modules, the second."""
+        if self._watch is None or self._watch.model is not self.model:
+            self._watch = WeightsWatch(self.model)
+        return (next(self.model.parameters()).device, self._watch.version())
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and

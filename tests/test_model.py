@@ -282,7 +282,7 @@ def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
 
 
 def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates():
-    from ntrl_core.model.numpy_field import NumpyField
+    from ntrl_core.model.numpy_field import NumpyField, WeightsWatch
 
     for kw in ({"metric": "iqe"}, {"kind": "ntf"}, {"point_cloud": True, "tokens": 8, "token_dim": 16, "heads": 2}):
         assert NumpyField.of(TimeField(2, ModelConfig(**{**SMALL, **kw}))) is None
@@ -332,6 +332,16 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     assert nf.stale(m)
     nf = NumpyField.of(m)
     assert not nf.stale(m) and nf.stale(TimeField(2, ModelConfig(**SMALL)))
+    # a swapped-in module, and after it a step that changes only the new module's weights
+    watch = WeightsWatch(m)
+    before = watch.version()
+    out = m.trunk.out
+    m.trunk.out = torch.nn.Linear(out.in_features, out.out_features)
+    assert nf.stale(m)
+    swapped = watch.version()
+    with torch.no_grad():
+        m.trunk.out.bias.add_(1.0)
+    assert len({before, swapped, watch.version()}) == 3
 
 
 def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch):

@@ -136,8 +136,10 @@ def test_a_cloud_conditioned_run_encodes_its_cloud_once_per_model(maze, monkeypa
 
 
 def test_plan_batch_makes_its_planners_again_for_a_new_model_or_new_weights(maze):
-    """plan_batch's planners hold the field they were made from: a run given another model, or
-    whose model's weights changed in place, plans as a planner made afresh on it would."""
+    """plan_batch's planners hold the field they were made from: a run given another model,
+    whose model's weights changed in place or which had a module swapped in, plans as a planner
+    made afresh on it would."""
+    import copy
     import dataclasses
 
     import torch
@@ -157,11 +159,15 @@ def test_plan_batch_makes_its_planners_again_for_a_new_model_or_new_weights(maze
     model.load_state_dict(maze.model.state_dict())
     nudge(model, 0)
     run.model = model
-    for _ in range(2):  # another model, then new weights in the same model
+    swap = copy.deepcopy(model.trunk.out)
+    nudge(swap, 2)
+    # another model, new weights in the same model, a module swapped in, new weights in that module
+    for change in (lambda: nudge(model, 1), lambda: setattr(model.trunk, "out", swap),
+                   lambda: nudge(swap, 3), lambda: None):
         got = run.plan(s, g, planner="gradient")
         fresh = run.planner("gradient").plan(run.scene.to_unit(s), run.scene.to_unit(g))
         assert got.success and fresh.success
         np.testing.assert_allclose(run.scene.to_unit(got.path), fresh.path, atol=1e-9)
         assert not np.isclose(got.length, first.length)
         first = got
-        nudge(model, 1)
+        change()

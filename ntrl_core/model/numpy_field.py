@@ -40,12 +40,28 @@ def _blas() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def weights_version(modules: list[nn.Module]) -> int:
-    """Changes whenever a parameter or buffer of these modules is updated in place (optimiser
-    steps, load_state_dict) or replaced. modules: the model's, listed once (walking the module
-    tree on every plan cost 0.09 ms, its tensors' versions 0.005)."""
-    return hash(tuple((id(t), t._version) for m in modules for d in (m._parameters, m._buffers)
-                      for t in d.values() if t is not None))
+class WeightsWatch:
+    """Tells when a model's weights change: ``version()`` changes whenever a parameter or buffer
+    is updated in place (optimiser steps, load_state_dict) or replaced, or a module is swapped
+    in. The module tree is walked once and again only after a swap: walking it on every plan
+    cost 0.07-0.09 ms, a version with the swap check 0.013 ms (0.010 without it)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        self.model = model
+        self._walk()
+
+    def _walk(self) -> None:
+        self._modules = list(self.model.modules())
+        self._children = self._child_ids()
+
+    def _child_ids(self) -> tuple[int, ...]:
+        return tuple(id(c) for m in self._modules for c in m._modules.values())
+
+    def version(self) -> int:
+        if self._child_ids() != self._children:
+            self._walk()
+        return hash(tuple((id(t), t._version) for m in self._modules for d in (m._parameters, m._buffers)
+                          for t in d.values() if t is not None))
 
 
 #: products with more inputs than this are summed over blocks of this many inputs, for batches of
@@ -90,8 +106,8 @@ class NumpyField:
 
     def __init__(self, model: TimeField) -> None:
         tr = model.trunk
-        self._modules = list(model.modules())
-        self.version = weights_version(self._modules)
+        self._watch = WeightsWatch(model)
+        self.version = self._watch.version()
         self.dof = model.dof
         self.B = model.fourier.B.detach().cpu().float().numpy().copy()  # (dof, n_freq)
         self.grid = None if model.grid is None else _Grid(model.grid)
@@ -121,7 +137,7 @@ class NumpyField:
 
     def stale(self, model: TimeField) -> bool:
         """The copy no longer matches model: another model, or its weights changed since."""
-        return model is not self._modules[0] or weights_version(self._modules) != self.version
+        return model is not self._watch.model or self._watch.version() != self.version
 
     @contextmanager
     def one_blas_thread(self) -> Iterator[None]:
