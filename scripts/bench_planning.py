@@ -124,9 +124,11 @@ def main() -> int:
         run = Run.load(rd)
         # two runs of one scene (say, an old and a new field) must not overwrite each other's report
         key, n = run.scene.name, 1
+        # the run's folder names it, with its parent where the folder is named for the scene
+        label = Path(rd).name if Path(rd).name != run.scene.name else "/".join(Path(rd).parts[-2:])
         while key in report["scenes"]:
             n += 1
-            key = f"{run.scene.name} ({Path(rd).name})" if n == 2 else f"{run.scene.name} ({Path(rd).name}, {n})"
+            key = f"{run.scene.name} ({label})" if n == 2 else f"{run.scene.name} ({label}, {n})"
         report["meta"].setdefault("runs", {})[key] = str(rd)
         starts, goals = problems(run, a.problems, a.seed)
         scene_rep = {}

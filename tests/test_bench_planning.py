@@ -44,7 +44,8 @@ def test_repeats_run_every_pass_and_report_it(tmp_path, monkeypatch):
 
 def test_two_runs_of_one_scene_are_both_reported(tmp_path, monkeypatch):
     """An old and a new field of the same scene, compared in one call: the second one's report
-    is kept under its own key (it used to overwrite the first), and meta says which run is which."""
+    is kept under its own key (it used to overwrite the first), named by its folder, and meta says
+    which run is which."""
     import json
     import shutil
 
@@ -60,4 +61,9 @@ def test_two_runs_of_one_scene_are_both_reported(tmp_path, monkeypatch):
     rep = json.loads(out.read_text())
     assert set(rep["scenes"]) == {"c3d_0", "c3d_0 (c3d_0_copy)", "c3d_0 (c3d_0_copy, 3)"}
     assert rep["meta"]["runs"]["c3d_0 (c3d_0_copy)"] == str(copy)
+    # a second field in a folder named for the scene is told apart by its parent folder
+    monkeypatch.setattr(sys, "argv", ["bench_planning.py", str(copy), str(root / "pretrained" / "c3d_0"),
+                                      "--problems", "1", "--planners", "mppi", "--threads", "1", "--json", str(out)])
+    assert main() == 0
+    assert set(json.loads(out.read_text())["scenes"]) == {"c3d_0", "c3d_0 (pretrained/c3d_0)"}
     assert all(rep["scenes"][k]["mppi"]["success_rate"] == 1.0 for k in rep["scenes"])
