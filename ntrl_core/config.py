@@ -255,10 +255,11 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # L_N at a fifth of the demo's weight: at or below the full weight in seven of eight
         # paired runs over the three mazes and three seeds, 0.02 points lower on average (maze_b
         # 0.07); the term's pull across narrow corridors costs more than it aligns there
-        # (docs/RESULTS.md 3x). Kept on with the divided anchors so far: dropping it was 0.023
-        # points lower over twelve paired runs (1.8 standard errors, 3ah), 0.030 over thirteen
-        # (2.2, all of it maze_c; level on maze_a), past the rule for dropping it (3ai).
-        # 3D kinds keep 1e-3 (not measured)
+        # (docs/RESULTS.md 3x). Kept on with the divided anchors: dropping it was 0.030 points
+        # lower over thirteen paired runs (2.2 standard errors, 3ai), 0.024 over fifteen once
+        # maze_a's and maze_b's fifth seeds were in (1.8, under the 2-se rule for dropping it;
+        # maze_a level, maze_b -0.02, maze_c -0.06), and ten minutes on maze_a had it 0.17
+        # higher without (3aj). 3D kinds keep 1e-3: without, c3d_0 +0.20, indoor_0 +0.02 (3aj)
         cfg.loss.w_normal = 2e-4
         # L_E's weight eased from 0.01 to 0.003 along the cosine: lower on maze_a (three seeds,
         # 1.21 against 1.32 %) and maze_b (1.15 against 1.17), level on maze_c (1.40 against
