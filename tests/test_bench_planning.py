@@ -61,9 +61,9 @@ def test_two_runs_of_one_scene_are_both_reported(tmp_path, monkeypatch):
     rep = json.loads(out.read_text())
     assert set(rep["scenes"]) == {"c3d_0", "c3d_0 (c3d_0_copy)", "c3d_0 (c3d_0_copy, 3)"}
     assert rep["meta"]["runs"]["c3d_0 (c3d_0_copy)"] == str(copy)
+    assert all(rep["scenes"][k]["mppi"]["success_rate"] == 1.0 for k in rep["scenes"])
     # a second field in a folder named for the scene is told apart by its parent folder
     monkeypatch.setattr(sys, "argv", ["bench_planning.py", str(copy), str(root / "pretrained" / "c3d_0"),
                                       "--problems", "1", "--planners", "mppi", "--threads", "1", "--json", str(out)])
     assert main() == 0
     assert set(json.loads(out.read_text())["scenes"]) == {"c3d_0", "c3d_0 (pretrained/c3d_0)"}
-    assert all(rep["scenes"][k]["mppi"]["success_rate"] == 1.0 for k in rep["scenes"])
