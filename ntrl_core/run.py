@@ -124,12 +124,17 @@ class Run:
         return self._context[2]
 
     def _stamp(self) -> tuple:
-        """The model's device and its weights' version (numpy_field.WeightsWatch): what a
-        cached encoding or planner was made from. Moving the model changes the first; training
-        it or loading weights into it (in place), or swapping one of its modules, the second."""
+        """The model's device and, for a cloud model, its weights' version
+        (numpy_field.WeightsWatch): what a cached encoding or planner was made from. Moving the
+        model changes the first; training it, loading weights into it or swapping one of its
+        modules the second. A plain model's planners evaluate the model itself, or a numpy copy
+        that watches the weights by itself, so its stamp leaves them out (no second watch per plan)."""
+        device = next(self.model.parameters()).device
+        if self.model.encoder is None:
+            return (device, None)
         if self._watch is None or self._watch.model is not self.model:
             self._watch = WeightsWatch(self.model)
-        return (next(self.model.parameters()).device, self._watch.version())
+        return (device, self._watch.version())
 
     def compile_inference(self, sizes: tuple[int, ...] = (1, 2, 3, 100, 200)) -> float:
         """torch.compile what the planners call: the embedding (MPPI's rollouts, the goals) and
