@@ -1,9 +1,9 @@
 """The maze ablation table, from scripts/diag_weight_average.py's scores of many seeds.
 
-Runs are named MAZE_VARIANT_sSEED (e.g. maze_c_noN_s3). Each is read at the average its
-training keeps: --average (the mazes' ema0.9; runs before docs/RESULTS.md 3af kept ema0.97,
-so read them with --average ema0.97 --keep ntf=ema0.9) unless --keep names another for its
-variant. Per maze and variant the table gives each seed's relative error (%), the mean and
+Runs are named MAZE_VARIANT_sSEED (e.g. maze_c_noN_s3; the variant may hold underscores). Each
+is read at the average its training keeps: --average (the mazes' ema0.9; runs before
+docs/RESULTS.md 3af kept ema0.97, so read them with --average ema0.97 --keep ntf=ema0.9) unless
+--keep names another for its variant. Per maze and variant the table gives each seed's relative error (%), the mean and
 standard deviation over seeds, and against the baseline variant the paired difference on the
 seeds both have (mean, its standard error, and on how many of them the baseline is ahead). A
 later score of the same run replaces an earlier one.
@@ -31,7 +31,9 @@ from pathlib import Path
 #: the paper's names for the variants' run names, for the figure
 LABELS = {"noE": "-L_E", "noTD": "-L_TD", "noN": "-L_N", "noC": "-L_C", "ntf": "NTF", "pntf": "P-NTF",
           "deepnorm": "DN", "mrn": "MRN", "iqe": "IQE", "pqe": "PQE", "euclidean": "Euclidean", "wn5e5": "L_N x 1/4"}
-NAME = re.compile(r"^(?P<maze>.+?)_(?P<variant>[A-Za-z0-9]+)_s(?P<seed>\d+)$")
+#: scene names are KIND_ID as the generators write them (maze_a, c3d_0), so a variant may hold
+#: underscores of its own (maze_c_lambda_c1_s0 is lambda_c1, not maze_c_lambda's c1)
+NAME = re.compile(r"^(?P<maze>[A-Za-z0-9]+_[A-Za-z0-9]+)_(?P<variant>\w+?)_s(?P<seed>\d+)$")
 
 
 def parse_name(run: str) -> tuple[str, str, int]:

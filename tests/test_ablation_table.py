@@ -15,6 +15,8 @@ def _row(run, e97, e90):
 
 def test_parse_name_reads_maze_variant_seed_from_a_path():
     assert parse_name("/tmp/runs/maze_a_noC_s12/") == ("maze_a", "noC", 12)
+    assert parse_name("maze_c_lambda_c1_s0") == ("maze_c", "lambda_c1", 0)
+    assert parse_name("c3d_0_ours3d_s1") == ("c3d_0", "ours3d", 1)
     with pytest.raises(ValueError):
         parse_name("maze_a_ours")
 
