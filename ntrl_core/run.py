@@ -157,7 +157,7 @@ class Run:
             q = torch.zeros(n, self.model.dof)
             with torch.inference_mode():
                 fn(q, cost.ctx)
-            if self.model.metric is not None and hasattr(self.model.metric, "analytic_grad"):
+            if self.model.closed_form:
                 cost.set_goals(torch.full((n, self.model.dof), 0.5))
                 cost.time_and_grad(q)
         self.embed = fn

@@ -93,17 +93,18 @@ def test_rollout_td_is_exact_in_free_space_and_needs_the_speed():
 
 def test_rollout_steps_of_a_real_field_follow_its_gradient_at_either_end():
     """TimeField.time_grad_one_end's fast path (one tangent pass of the moving end, the other's
-    embedding reused) gives what time_grad_embed gives, for each end; IQE, an asymmetric metric
-    with no closed-form gradient, checks the generic path's choice of end."""
+    embedding reused) gives what autograd gives, for each end: the metric and NTFields' closed
+    forms (NTF's T also depends on the ends directly), and IQE, an asymmetric metric with no
+    closed-form gradient, which checks the generic path's choice of end."""
     g = torch.Generator().manual_seed(3)
     q, other = torch.rand(16, 2, generator=g) - 0.5, torch.rand(16, 2, generator=g) - 0.5
-    for metric in ("l1linf", "iqe"):
+    for kw in ({"metric": "l1linf"}, {"metric": "iqe"}, {"kind": "ntf"}):
         torch.manual_seed(0)
-        m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16, metric=metric))
+        m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16, **kw))
+        t_ref, gs_ref, _ = (x.detach() for x in m.time_and_grad_autograd(q, other))
+        t_ref_g, _, gg_ref = (x.detach() for x in m.time_and_grad_autograd(other, q))
         with torch.no_grad():
             f_other = m.embed(other)
-            t_ref, gs_ref, _, _, _ = m.time_grad_embed(q, other)
-            t_ref_g, _, gg_ref, _, _ = m.time_grad_embed(other, q)
             t, gq = m.time_grad_one_end(q, other, f_other, "s")
             t_g, gq_g = m.time_grad_one_end(q, other, f_other, "g")
         assert torch.allclose(t, t_ref, atol=1e-6) and torch.allclose(gq, gs_ref, atol=1e-5)
@@ -690,15 +691,27 @@ def test_mean_loss_in_uneven_chunks_equals_the_loss_of_the_whole_batch():
         assert got[k] == pytest.approx(float(v), rel=1e-5)
 
 
-def test_the_loss_is_the_same_whichever_way_it_gets_grad_t():
+NTF_TERMS = {"td": False, "normal": False, "causality": False}
+
+
+@pytest.mark.parametrize("model,terms", [({}, {}), ({"kind": "ntf"}, NTF_TERMS),
+                                         ({"kind": "ntf"}, {**NTF_TERMS, "viscosity": 1e-3})])
+def test_the_loss_is_the_same_whichever_way_it_gets_grad_t(model, terms):
     """train.input_grad picks autograd's double backward or forward tangents for grad_q T: the
-    loss and its weight gradients must not depend on it."""
-    m = TimeField(2, ModelConfig(n_freq=16, width=32, blocks=2, latent=64)).double()
+    loss and its weight gradients must not depend on it (ours, NTF, P-NTF's viscosity). The
+    tangent path takes no input gradient by autograd: torch.compile (train.compile) cannot trace
+    a double backward, which NTF models used to take on either path."""
+    m = TimeField(2, ModelConfig(n_freq=16, width=32, blocks=2, latent=64, **model)).double()
     b = _free_batch()
     out = {}
     for how in ("tangent", "autograd"):
         m.zero_grad()
-        loss, _ = ntrl_loss(m, b, LossConfig(), LO, HI, input_grad=how)
+        torch.manual_seed(1)  # the viscosity's random directions
+        if how == "tangent":
+            m.time_and_grad_autograd = None  # called, it would raise
+        else:
+            del m.time_and_grad_autograd
+        loss, _ = ntrl_loss(m, b, LossConfig(**terms), LO, HI, input_grad=how)
         loss.backward()
         out[how] = (loss.detach(), torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
     torch.testing.assert_close(out["tangent"][0], out["autograd"][0], rtol=1e-10, atol=1e-12)

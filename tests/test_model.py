@@ -105,9 +105,10 @@ def test_input_gradient_matches_finite_differences():
         assert torch.allclose(gg[:, k], fd_g, atol=1e-6)
 
 
-def test_weight_gradients_through_the_tangent_path_match_double_backward():
+@pytest.mark.parametrize("cfg", [dict(), dict(kind="ntf")])
+def test_weight_gradients_through_the_tangent_path_match_double_backward(cfg):
     """The loss differentiates grad_q T w.r.t. the weights: both paths must agree there too."""
-    m = _model(2)
+    m = _model(2, **cfg)
     g = torch.Generator().manual_seed(5)
     qs = torch.rand(6, 2, generator=g, dtype=torch.float64) - 0.5
     qg = torch.rand(6, 2, generator=g, dtype=torch.float64) - 0.5
@@ -240,13 +241,14 @@ GRID = {"grid_levels": 3, "grid_min_res": 3, "grid_max_res": 12, "grid_table_siz
 
 @pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64}),
                                     (2, {"sigma_high": 6.0}), (2, GRID), (3, GRID), (2, {"n_freq": 80}),
-                                    (3, {**GRID, "n_freq": 64}), (2, {"sharpness": 30.0})])
+                                    (3, {**GRID, "n_freq": 64}), (2, {"sharpness": 30.0}), (2, {"kind": "ntf"}),
+                                    (3, {"kind": "ntf", **GRID})])
 @pytest.mark.parametrize("n", [7, 20])
 def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
     """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
-    time and floored gradient as torch, in float32 (grid features too, dense and hashed; with
-    n_freq 80 or grid features beside 64, the first layers have over 128 inputs, which 20
-    points' products sum block by block)."""
+    time and floored gradient as torch, in float32 (NTFields' head and grid features too, dense
+    and hashed; with n_freq 80 or grid features beside 64, the first layers have over 128
+    inputs, which 20 points' products sum block by block)."""
     from ntrl_core.model.numpy_field import NumpyField
     from ntrl_core.model.timefield import field_time_and_grad
 
@@ -284,7 +286,7 @@ def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
 def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates():
     from ntrl_core.model.numpy_field import NumpyField, WeightsWatch
 
-    for kw in ({"metric": "iqe"}, {"kind": "ntf"}, {"point_cloud": True, "tokens": 8, "token_dim": 16, "heads": 2}):
+    for kw in ({"metric": "iqe"}, {"point_cloud": True, "tokens": 8, "token_dim": 16, "heads": 2}):
         assert NumpyField.of(TimeField(2, ModelConfig(**{**SMALL, **kw}))) is None
     m = TimeField(2, ModelConfig(**SMALL))
     cost = FieldCostToGo(m)

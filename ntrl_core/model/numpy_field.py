@@ -6,10 +6,10 @@ a tangent pass than computing them. The same float32 arithmetic in numpy is 2.5-
 there (docs/RESULTS.md 2g); on large batches torch is as fast or faster, so FieldCostToGo uses
 this copy only below a size limit.
 
-The copy covers metric models (grid features included) without a point-cloud encoder whose
-metric has a closed-form gradient (L1-of-L-infinity, Euclidean): ``NumpyField.of(model)``
-gives None for the others. It holds the weights as they were when it was made;
-``stale(model)`` says when they changed.
+The copy covers models without a point-cloud encoder (grid features included) whose T has a
+closed-form gradient in the embeddings: the L1-of-L-infinity and Euclidean metrics and NTFields'
+factorised head. ``NumpyField.of(model)`` gives None for the others. It holds the weights as
+they were when it was made; ``stale(model)`` says when they changed.
 
 Its matrix products run on one BLAS thread: numpy's OpenBLAS would otherwise spread the 64-point
 products over both cores, where its spinning threads and torch's fight over the same cores
@@ -24,6 +24,7 @@ from functools import cache
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.special import expit
 from threadpoolctl import ThreadpoolController
 from torch import nn
 
@@ -116,8 +117,14 @@ class NumpyField:
         self.layers = [[_linear(lin) for lin in block] for block in tr.layers]
         self.alpha = tr._alpha().detach().cpu().float().numpy().copy()
         self.out = _linear(tr.out)
-        self.prior = bool(model.cfg.euclidean_prior)
+        self.prior = bool(model.cfg.euclidean_prior) and model.metric is not None
+        self._held = False  # inside one_blas_thread
         m = model.metric
+        if m is None:  # NTFields' head; W1 (width, 2 latent) also as it is, for the gradient
+            self.metric = "ntf"
+            self.tau1, self.tau2 = _linear(model.tau[0]), _linear(model.tau[2])
+            self.tau1_w = np.ascontiguousarray(model.tau[0].weight.detach().cpu().float().numpy())
+            return
         if isinstance(m, L1LInf):
             self.metric = "l1linf"
             self.groups, self.group_size, self.k, self.eps = m.a, m.b, m.k, m.eps
@@ -125,13 +132,12 @@ class NumpyField:
             self.metric = "euclidean"
             self.eps = m.eps
         self.c = m.c
-        self._held = False  # inside one_blas_thread
 
     @classmethod
     def of(cls, model: TimeField) -> NumpyField | None:
-        """The copy, or None where it does not apply (other kinds, metrics or a cloud encoder)."""
-        if (model.cfg.kind != "metric" or model.attention is not None
-                or type(model.metric) not in (L1LInf, Euclidean)):
+        """The copy, or None where it does not apply (other metrics or a cloud encoder)."""
+        if model.attention is not None or (model.metric is not None
+                                           and type(model.metric) not in (L1LInf, Euclidean)):
             return None
         return cls(model)
 
@@ -209,12 +215,18 @@ class NumpyField:
     # --- the metric ------------------------------------------------------------------------
     def time_from_embeddings(self, qs: np.ndarray, qg: np.ndarray, fs: np.ndarray, fg: np.ndarray) -> np.ndarray:
         """(n, dof) configurations and their (n, latent) embeddings -> T (n,)."""
+        if self.metric == "ntf":
+            return self._ntf(qs - qg, fs, fg)[0]
         return self._time_of_differences(qs - qg, fs - fg)
 
     def time_to_goals(self, qs: np.ndarray, goals: np.ndarray, fs: np.ndarray, fg: np.ndarray, k: int) -> np.ndarray:
         """time_from_embeddings for k configurations per goal, without repeating the goals:
         qs (P k, dof), fs (P k, latent) in goal order; goals (P, dof), fg (P, latent) -> (P k,)."""
         p = len(goals)
+        if self.metric == "ntf":  # the goals broadcast over their k rows
+            n = len(qs)
+            return self._ntf((qs.reshape(p, k, -1) - goals[:, None]).reshape(n, -1),
+                             fs.reshape(p, k, -1), fg[:, None])[0].reshape(n)
         return self._time_of_differences((qs.reshape(p, k, -1) - goals[:, None]).reshape(p * k, -1),
                                          (fs.reshape(p, k, -1) - fg[:, None]).reshape(p * k, -1))
 
@@ -231,6 +243,29 @@ class NumpyField:
             t = t + np.sqrt(np.square(dq).sum(-1) + 1e-12)
         return t
 
+    def _ntf(self, dq: np.ndarray, fs: np.ndarray, fg: np.ndarray, grad: bool = False
+             ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """NTFields' T = |dq| / tau(fs, fg) as the torch model's embedding_grad: dq (n, dof),
+        fs and fg (..., latent) broadcasting to n rows -> (T (n,), and with grad dT/dfs (n,
+        latent) and dT/dq_s through dq (n, dof))."""
+        hi, lo = np.maximum(fs, fg), np.minimum(fs, fg)
+        sym = np.concatenate([hi, lo], axis=-1).reshape(len(dq), -1)
+        h = _affine(sym, self.tau1)
+        sh = expit(h)
+        s = expit(_affine(h * sh, self.tau2)[:, 0])
+        tau = np.maximum(s, np.float32(1e-4))
+        dist = np.sqrt((dq * dq).sum(-1) + np.float32(1e-8))
+        t = dist / tau
+        if not grad:
+            return t, None, None
+        dz = -t / tau * s * (1 - s) * (s >= 1e-4)
+        dsym = (dz[:, None] * self.tau2[0][:, 0] * sh * (1 + h * (1 - sh))) @ self.tau1_w
+        g_max, g_min = np.split(dsym, 2, axis=-1)
+        fs_b = np.broadcast_to(fs, hi.shape).reshape(len(dq), -1)
+        fg_b = np.broadcast_to(fg, hi.shape).reshape(len(dq), -1)
+        w = (fs_b > fg_b).astype(np.float32) + np.float32(0.5) * (fs_b == fg_b)
+        return t, w * g_max + (1 - w) * g_min, dq / (dist * tau)[:, None]
+
     def time_and_grad(self, x: np.ndarray, goals: np.ndarray, fg: np.ndarray, floor: float
                       ) -> tuple[np.ndarray, np.ndarray]:
         """The planners' cost max(T, floor |x - goal|) and its gradient in x, as the torch
@@ -238,7 +273,10 @@ class NumpyField:
         with self.one_blas_thread():
             fx, tf = self._embed_tangent(x)
         diff = fx - fg
-        if self.metric == "l1linf":
+        gq = None
+        if self.metric == "ntf":
+            t, gf, gq = self._ntf(x.astype(np.float32, copy=False) - goals, fx, fg, grad=True)
+        elif self.metric == "l1linf":
             dg = _group_major(diff, self.groups, self.group_size)
             d = np.sqrt(dg * dg + self.eps)
             kd = self.k * d
@@ -252,6 +290,8 @@ class NumpyField:
             t = self.c * n
             gf = self.c * diff / n[:, None]
         g = (tf @ gf[:, :, None])[..., 0]
+        if gq is not None:
+            g += gq
         x = x.astype(np.float32, copy=False)
         if self.prior:
             dq = x - goals

@@ -2,7 +2,9 @@
 
 f = final linear o PirateNet trunk o [cross attention with cloud tokens] o Fourier features.
 ``time_and_grad`` returns T and both input gradients from one tangent-carrying forward pass
-(no double backward), keeping the graph for the loss's ordinary backward.
+(no double backward), keeping the graph for the loss's ordinary backward. It needs T's gradient
+in the embeddings, which ``embedding_grad`` gives in closed form for the L1-of-L-infinity and
+Euclidean metrics and NTFields' head (``closed_form``); the other metrics take it by autograd.
 """
 from __future__ import annotations
 
@@ -131,6 +133,35 @@ class TimeField(nn.Module):
         b = qs.shape[0]
         return self.time_from_embeddings(qs, qg, f[:b], f[b:])
 
+    @property
+    def closed_form(self) -> bool:
+        """T's gradient in the embeddings has a closed form (embedding_grad)."""
+        return self.metric is None or hasattr(self.metric, "analytic_grad")
+
+    def embedding_grad(self, qs: Tensor, qg: Tensor, fs: Tensor, fg: Tensor
+                       ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """For closed_form models: (B, dof) configurations, (B, latent) embeddings -> (T (B,),
+        dT/df_s, dT/df_g (B, latent), dT/dq_s through the configurations directly (B, dof), or
+        None where T depends on them only through the embeddings; dT/dq_g's is its negative).
+        The Euclidean prior is not included (``_add_prior``)."""
+        if self.metric is not None:
+            return (*self.metric.analytic_grad(fs, fg), None)
+        # NTFields: T = |q_s - q_g| / tau, tau = sigmoid(w2 . silu(W1 [max(fs, fg), min(fs, fg)]))
+        lin1, lin2 = self.tau[0], self.tau[2]
+        h = lin1(torch.cat([torch.maximum(fs, fg), torch.minimum(fs, fg)], dim=-1))
+        s = torch.sigmoid(lin2(torch.nn.functional.silu(h)).squeeze(-1))
+        tau = s.clamp_min(1e-4)
+        d = qs - qg
+        dist = torch.sqrt((d * d).sum(-1) + 1e-8)
+        t = dist / tau
+        dz = -t / tau * s * (1 - s) * (s >= 1e-4)  # dT/d(the logit)
+        sh = torch.sigmoid(h)
+        dsym = (dz[..., None] * lin2.weight[0] * sh * (1 + h * (1 - sh))) @ lin1.weight  # (B, 2 latent)
+        g_max, g_min = dsym.chunk(2, dim=-1)
+        # max and min split a tie's gradient evenly, as torch's autograd does
+        w = (fs > fg).to(fs.dtype) + 0.5 * (fs == fg).to(fs.dtype)
+        return t, w * g_max + (1 - w) * g_min, (1 - w) * g_max + w * g_min, d / (dist * tau)[..., None]
+
     def time_and_grad(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """-> (T (B,), dT/dq_s (B, dof), dT/dq_g (B, dof)); differentiable w.r.t. the weights."""
         return self.time_grad_embed(qs, qg, ctx)[:3]
@@ -139,12 +170,11 @@ class TimeField(nn.Module):
                         ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """-> (T, dT/dq_s, dT/dq_g, f(q_s), f(q_g)): the gradients from one tangent-carrying pass."""
         b = qs.shape[0]
-        if self.metric is None:
-            return self.time_and_grad_autograd(qs, qg, ctx, with_embeddings=True)
         f, tf = self.embed_tangent(torch.cat([qs, qg]), ctx)
         fs, fg = f[:b], f[b:]
-        if hasattr(self.metric, "analytic_grad"):
-            t, gx, gy = self.metric.analytic_grad(fs, fg)
+        gq = None
+        if self.closed_form:
+            t, gx, gy, gq = self.embedding_grad(qs, qg, fs, fg)
         else:
             with torch.enable_grad():
                 xs, xg = fs, fg
@@ -154,6 +184,8 @@ class TimeField(nn.Module):
                 gx, gy = torch.autograd.grad(t.sum(), (xs, xg), create_graph=torch.is_grad_enabled())
         gs = torch.einsum("bkf,bf->bk", tf[:b], gx)
         gg = torch.einsum("bkf,bf->bk", tf[b:], gy)
+        if gq is not None:
+            gs, gg = gs + gq, gg - gq
         if self.cfg.euclidean_prior:
             t, gs, gg = self._add_prior(qs, qg, t, gs, gg)
         return t, gs, gg, fs, fg
@@ -162,9 +194,9 @@ class TimeField(nn.Module):
                           ctx: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """T and its gradient w.r.t. one moving end q (B, dof), the other end's embedding f_other
         (B, latent) already known: end "s" -> (T(q, other), dT/dq), "g" -> (T(other, q), dT/dq),
-        shapes (B,), (B, dof). With a closed-form metric gradient only q is embedded (a policy
-        rollout moves one end, so the other's embedding is reused); otherwise both ends are."""
-        if self.metric is None or not hasattr(self.metric, "analytic_grad") or self.cfg.euclidean_prior:
+        shapes (B,), (B, dof). For closed_form models only q is embedded (a policy rollout
+        moves one end, so the other's embedding is reused); otherwise both ends are."""
+        if not self.closed_form or self.cfg.euclidean_prior:
             if end == "s":
                 t, g, _, _, _ = self.time_grad_embed(q, other, ctx)
             else:
@@ -172,10 +204,12 @@ class TimeField(nn.Module):
             return t, g
         f, tf = self.embed_tangent(q, ctx)
         if end == "s":
-            t, g, _ = self.metric.analytic_grad(f, f_other)
+            t, g, _, gq = self.embedding_grad(q, other, f, f_other)
         else:
-            t, _, g = self.metric.analytic_grad(f_other, f)
-        return t, torch.einsum("bkf,bf->bk", tf, g)
+            t, _, g, gq = self.embedding_grad(other, q, f_other, f)
+            gq = None if gq is None else -gq
+        g = torch.einsum("bkf,bf->bk", tf, g)
+        return t, (g if gq is None else g + gq)
 
     @staticmethod
     def _add_prior(qs: Tensor, qg: Tensor, t: Tensor, gs: Tensor, gg: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -187,7 +221,8 @@ class TimeField(nn.Module):
     def time_and_grad_autograd(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None,
                                with_embeddings: bool = False):
         """Reference path: input gradients by autograd (create_graph=True: a double backward
-        when the loss is differentiated). Used by NTF models and to check the tangent path."""
+        when the loss is differentiated). Training's default on the CPU (docs/RESULTS.md 3g),
+        and the check of the tangent path."""
         with torch.enable_grad():
             qs_ = qs.detach().requires_grad_(True)
             qg_ = qg.detach().requires_grad_(True)
@@ -299,7 +334,7 @@ class FieldCostToGo:
         if self._np is not None and len(x) <= self.numpy_max and x.device.type == "cpu":
             t, g = self._np.time_and_grad(x.detach().numpy(), self.goals.numpy(), self.fg.numpy(), self.floor)
             return torch.from_numpy(t), torch.from_numpy(g)
-        if m.metric is not None and hasattr(m.metric, "analytic_grad"):
+        if m.closed_form:
             with torch.inference_mode():
                 return self.grad_fn(m, self.ctx, self.floor, x, self.goals, self.fg)
         t, gs, _ = m.time_and_grad_autograd(x, self.goals, self.ctx)
@@ -320,13 +355,15 @@ def _floored(floor: float, x: Tensor, goals: Tensor, t: Tensor, g: Tensor) -> tu
 def field_time_and_grad(model: TimeField, ctx: Tensor | None, floor: float, x: Tensor, goals: Tensor,
                         fg: Tensor) -> tuple[Tensor, Tensor]:
     """The planners' cost max(T, floor |x - goal|) and its gradient in x, in one tangent pass,
-    for metrics with ``analytic_grad``. x, goals: (P, dof); fg: (P, latent) the goals'
+    for ``closed_form`` models. x, goals: (P, dof); fg: (P, latent) the goals'
     embeddings -> (T (P,), dT/dx (P, dof)). A plain function of its arguments, so that
     torch.compile can fuse it whole (Run.compile_inference): on the few points a planner steps,
     dispatching each op costs more than its arithmetic."""
     fx, tf = model.embed_tangent(x, ctx)
-    t, gx, _ = model.metric.analytic_grad(fx, fg)
+    t, gx, _, gq = model.embedding_grad(x, goals, fx, fg)
     g = torch.einsum("bkf,bf->bk", tf, gx)
+    if gq is not None:
+        g = g + gq
     if model.cfg.euclidean_prior:
         t, g, _ = model._add_prior(x, goals, t, g, g)
     return _floored(floor, x, goals, t, g)
