@@ -346,6 +346,23 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     assert len({before, swapped, watch.version()}) == 3
 
 
+def test_an_ntf_fields_planner_cost_answers_alike_from_the_numpy_copy_and_torch():
+    """NTFields' factorised T goes through the numpy copy like a metric model: the planners'
+    calls (the floored gradient step, rollout values both ways) answer as torch does."""
+    m = TimeField(3, ModelConfig(**{**SMALL, "kind": "ntf"}))
+    cost, numpy_off = FieldCostToGo(m), FieldCostToGo(m, numpy_max=0)
+    assert cost._np is not None and numpy_off._np is None
+    gen = torch.Generator().manual_seed(2)
+    g, x = torch.rand(4, 3, generator=gen) - 0.5, torch.rand(4, 3, generator=gen) - 0.5
+    xs = torch.rand(4, 6, 3, generator=gen) - 0.5
+    cost.set_goals(g)
+    numpy_off.set_goals(g)
+    for a, b in zip(cost.time_and_grad(x), numpy_off.time_and_grad(x)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(cost.time(xs), numpy_off.time(xs), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(cost.time_np(xs.numpy()), numpy_off.time(xs).numpy(), rtol=1e-5, atol=1e-5)
+
+
 def test_the_numpy_copy_runs_its_matrix_products_on_one_blas_thread(monkeypatch):
     """Threaded BLAS products beside torch's threads fight over the cores: the copy limits BLAS
     to one thread for its own calls only."""
