@@ -9,6 +9,7 @@ from typing import Any
 import yaml
 
 from .losses import SCHEDULED_LOSS_SETTINGS, LossConfig
+from .model.metrics import METRICS
 from .model.timefield import ModelConfig
 from .roadmap import RoadmapConfig
 from .samples import SampleConfig
@@ -148,6 +149,11 @@ class RunConfig:
         if not isinstance(self.loss.td_points, int) or self.loss.td_points < 2:
             raise ConfigError(f"loss.td_points must be an integer of at least 2; got {self.loss.td_points!r}")
         m = self.model
+        if m.kind not in ("metric", "ntf") or (m.kind == "metric" and m.metric not in METRICS):
+            raise ConfigError(f"model.kind must be metric or ntf, and a metric model's model.metric one of "
+                              f"{', '.join(sorted(METRICS))}; got {m.kind!r}, {m.metric!r}")
+        if m.kind == "ntf" and m.euclidean_prior:
+            raise ConfigError("model.euclidean_prior is for metric models, not kind 'ntf'")
         if not (m.sigma_high >= 0 and 0 <= m.high_share <= 1):
             raise ConfigError(f"model.sigma_high must be >= 0 and model.high_share in [0, 1]; got "
                               f"{m.sigma_high!r}, {m.high_share!r}")

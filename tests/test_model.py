@@ -346,6 +346,11 @@ def test_the_numpy_copy_covers_only_what_it_mirrors_and_follows_weight_updates()
     assert len({before, swapped, watch.version()}) == 3
 
 
+def test_the_euclidean_prior_is_refused_for_ntf_models():
+    with pytest.raises(ValueError, match="euclidean_prior"):
+        TimeField(2, ModelConfig(**{**SMALL, "kind": "ntf", "euclidean_prior": True}))
+
+
 def test_an_ntf_fields_planner_cost_answers_alike_from_the_numpy_copy_and_torch():
     """NTFields' factorised T goes through the numpy copy like a metric model: the planners'
     calls (the floored gradient step, rollout values both ways) answer as torch does."""

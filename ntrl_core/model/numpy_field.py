@@ -117,7 +117,7 @@ class NumpyField:
         self.layers = [[_linear(lin) for lin in block] for block in tr.layers]
         self.alpha = tr._alpha().detach().cpu().float().numpy().copy()
         self.out = _linear(tr.out)
-        self.prior = bool(model.cfg.euclidean_prior) and model.metric is not None
+        self.prior = bool(model.cfg.euclidean_prior)
         self._held = False  # inside one_blas_thread
         m = model.metric
         if m is None:  # NTFields' head; W1 (width, 2 latent) also as it is, for the gradient

@@ -80,6 +80,8 @@ class TimeField(nn.Module):
             self.metric = make_metric(cfg.metric, cfg.latent, cfg.scale, cfg.sharpness)
             self.tau = None
         elif cfg.kind == "ntf":
+            if cfg.euclidean_prior:  # T = |q_s - q_g| / tau has the straight line in it already
+                raise ValueError("model.euclidean_prior is for metric models, not kind 'ntf'")
             self.metric = None
             self.tau = nn.Sequential(nn.Linear(2 * cfg.latent, cfg.width), nn.SiLU(), nn.Linear(cfg.width, 1))
         else:
