@@ -3,10 +3,10 @@
 Runs are named MAZE_VARIANT_sSEED (e.g. maze_c_noN_s3; the variant may hold underscores). Each
 is read at the average its training keeps: --average (the mazes' ema0.9; runs before
 docs/RESULTS.md 3af kept ema0.97, so read them with --average ema0.97 --keep ntf=ema0.9) unless
---keep names another for its variant. Per maze and variant the table gives each seed's relative error (%), the mean and
-standard deviation over seeds, and against the baseline variant the paired difference on the
-seeds both have (mean, its standard error, and on how many of them the baseline is ahead). A
-later score of the same run replaces an earlier one.
+--keep names another for its variant. Per maze and variant the table gives each seed's relative
+error (%), the mean and standard deviation over seeds, and against the baseline variant the
+paired difference on the seeds both have (mean, its standard error, and on how many of them the
+baseline is ahead). A later score of the same run replaces an earlier one.
 
     python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json \
         --average ema0.97 --keep ntf=ema0.9 [--value maze_c_ntf_s2=1.341] [--json OUT.json] [--plot FIG.png]

@@ -95,10 +95,11 @@ def test_rollout_steps_of_a_real_field_follow_its_gradient_at_either_end():
     """TimeField.time_grad_one_end's fast path (one tangent pass of the moving end, the other's
     embedding reused) gives what autograd gives, for each end: the metric and NTFields' closed
     forms (NTF's T also depends on the ends directly), and IQE, an asymmetric metric with no
-    closed-form gradient, which checks the generic path's choice of end."""
+    closed-form gradient, which checks the generic path's choice of end; the Euclidean prior's
+    direct term on the fast path too."""
     g = torch.Generator().manual_seed(3)
     q, other = torch.rand(16, 2, generator=g) - 0.5, torch.rand(16, 2, generator=g) - 0.5
-    for kw in ({"metric": "l1linf"}, {"metric": "iqe"}, {"kind": "ntf"}):
+    for kw in ({"metric": "l1linf"}, {"metric": "iqe"}, {"kind": "ntf"}, {"euclidean_prior": True}):
         torch.manual_seed(0)
         m = TimeField(2, ModelConfig(n_freq=8, width=16, blocks=1, latent=16, **kw))
         t_ref, gs_ref, _ = (x.detach() for x in m.time_and_grad_autograd(q, other))
@@ -699,7 +700,7 @@ NTF_TERMS = {"td": False, "normal": False, "causality": False}
 
 @pytest.mark.parametrize("model,terms", [({}, {}), ({"kind": "ntf"}, NTF_TERMS),
                                          ({"kind": "ntf"}, {**NTF_TERMS, "viscosity": 1e-3})])
-def test_the_loss_is_the_same_whichever_way_it_gets_grad_t(model, terms):
+def test_the_loss_is_the_same_whichever_way_it_gets_grad_t(model, terms, monkeypatch):
     """train.input_grad picks autograd's double backward or forward tangents for grad_q T: the
     loss and its weight gradients must not depend on it (ours, NTF, P-NTF's viscosity). The
     tangent path takes no input gradient by autograd: torch.compile (train.compile) cannot trace
@@ -710,11 +711,10 @@ def test_the_loss_is_the_same_whichever_way_it_gets_grad_t(model, terms):
     for how in ("tangent", "autograd"):
         m.zero_grad()
         torch.manual_seed(1)  # the viscosity's random directions
-        if how == "tangent":
-            m.time_and_grad_autograd = None  # called, it would raise
-        else:
-            del m.time_and_grad_autograd
-        loss, _ = ntrl_loss(m, b, LossConfig(**terms), LO, HI, input_grad=how)
+        with monkeypatch.context() as mp:
+            if how == "tangent":
+                mp.setattr(m, "time_and_grad_autograd", None)  # called, it would raise
+            loss, _ = ntrl_loss(m, b, LossConfig(**terms), LO, HI, input_grad=how)
         loss.backward()
         out[how] = (loss.detach(), torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
     torch.testing.assert_close(out["tangent"][0], out["autograd"][0], rtol=1e-10, atol=1e-12)

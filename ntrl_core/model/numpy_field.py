@@ -261,9 +261,7 @@ class NumpyField:
         dz = -t / tau * s * (1 - s) * (s >= 1e-4)
         dsym = (dz[:, None] * self.tau2[0][:, 0] * sh * (1 + h * (1 - sh))) @ self.tau1_w
         g_max, g_min = np.split(dsym, 2, axis=-1)
-        fs_b = np.broadcast_to(fs, hi.shape).reshape(len(dq), -1)
-        fg_b = np.broadcast_to(fg, hi.shape).reshape(len(dq), -1)
-        w = (fs_b > fg_b).astype(np.float32) + np.float32(0.5) * (fs_b == fg_b)
+        w = ((fs > fg) + np.float32(0.5) * (fs == fg)).astype(np.float32).reshape(len(dq), -1)
         return t, w * g_max + (1 - w) * g_min, dq / (dist * tau)[:, None]
 
     def time_and_grad(self, x: np.ndarray, goals: np.ndarray, fg: np.ndarray, floor: float
@@ -272,12 +270,11 @@ class NumpyField:
         ``field_time_and_grad``. x, goals: (n, dof); fg: (n, latent) -> (T (n,), dT/dx (n, dof))."""
         with self.one_blas_thread():
             fx, tf = self._embed_tangent(x)
-        diff = fx - fg
         gq = None
         if self.metric == "ntf":
             t, gf, gq = self._ntf(x.astype(np.float32, copy=False) - goals, fx, fg, grad=True)
         elif self.metric == "l1linf":
-            dg = _group_major(diff, self.groups, self.group_size)
+            dg = _group_major(fx - fg, self.groups, self.group_size)
             d = np.sqrt(dg * dg + self.eps)
             kd = self.k * d
             top = kd.max(0)
@@ -286,6 +283,7 @@ class NumpyField:
             t = self.c * ((top + np.log(se) - math.log(self.group_size)) / self.k).sum(-1)
             gf = np.moveaxis(self.c * (e / se) * dg / d, 0, -1).reshape(len(x), -1)  # softmax-weighted |.|'
         else:
+            diff = fx - fg
             n = np.sqrt((diff * diff).sum(-1) + self.eps)
             t = self.c * n
             gf = self.c * diff / n[:, None]

@@ -145,9 +145,13 @@ class TimeField(nn.Module):
         """For closed_form models: (B, dof) configurations, (B, latent) embeddings -> (T (B,),
         dT/df_s, dT/df_g (B, latent), dT/dq_s through the configurations directly (B, dof), or
         None where T depends on them only through the embeddings; dT/dq_g's is its negative).
-        The Euclidean prior is not included (``_add_prior``)."""
+        The direct part is the Euclidean prior's for a metric model with one, NTF's distance."""
         if self.metric is not None:
-            return (*self.metric.analytic_grad(fs, fg), None)
+            t, gx, gy = self.metric.analytic_grad(fs, fg)
+            if not self.cfg.euclidean_prior:
+                return t, gx, gy, None
+            t, gq = self._prior(qs, qg, t)
+            return t, gx, gy, gq
         # NTFields: T = |q_s - q_g| / tau, tau = sigmoid(w2 . silu(W1 [max(fs, fg), min(fs, fg)]))
         lin1, lin2 = self.tau[0], self.tau[2]
         h = lin1(torch.cat([torch.maximum(fs, fg), torch.minimum(fs, fg)], dim=-1))
@@ -184,12 +188,12 @@ class TimeField(nn.Module):
                     xs, xg = fs.detach().requires_grad_(), fg.detach().requires_grad_()
                 t = self.metric(xs, xg)
                 gx, gy = torch.autograd.grad(t.sum(), (xs, xg), create_graph=torch.is_grad_enabled())
+            if self.cfg.euclidean_prior:
+                t, gq = self._prior(qs, qg, t)
         gs = torch.einsum("bkf,bf->bk", tf[:b], gx)
         gg = torch.einsum("bkf,bf->bk", tf[b:], gy)
         if gq is not None:
             gs, gg = gs + gq, gg - gq
-        if self.cfg.euclidean_prior:
-            t, gs, gg = self._add_prior(qs, qg, t, gs, gg)
         return t, gs, gg, fs, fg
 
     def time_grad_one_end(self, q: Tensor, other: Tensor, f_other: Tensor, end: str = "s",
@@ -198,7 +202,7 @@ class TimeField(nn.Module):
         (B, latent) already known: end "s" -> (T(q, other), dT/dq), "g" -> (T(other, q), dT/dq),
         shapes (B,), (B, dof). For closed_form models only q is embedded (a policy rollout
         moves one end, so the other's embedding is reused); otherwise both ends are."""
-        if not self.closed_form or self.cfg.euclidean_prior:
+        if not self.closed_form:
             if end == "s":
                 t, g, _, _, _ = self.time_grad_embed(q, other, ctx)
             else:
@@ -214,11 +218,11 @@ class TimeField(nn.Module):
         return t, (g if gq is None else g + gq)
 
     @staticmethod
-    def _add_prior(qs: Tensor, qg: Tensor, t: Tensor, gs: Tensor, gg: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _prior(qs: Tensor, qg: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """The Euclidean prior added: (T + |q_s - q_g|, its gradient in q_s (B, dof))."""
         d = qs - qg
         n = torch.sqrt((d * d).sum(-1) + 1e-12)
-        u = d / n[:, None]
-        return t + n, gs + u, gg - u
+        return t + n, d / n[..., None]
 
     def time_and_grad_autograd(self, qs: Tensor, qg: Tensor, ctx: Tensor | None = None,
                                with_embeddings: bool = False):
@@ -366,6 +370,4 @@ def field_time_and_grad(model: TimeField, ctx: Tensor | None, floor: float, x: T
     g = torch.einsum("bkf,bf->bk", tf, gx)
     if gq is not None:
         g = g + gq
-    if model.cfg.euclidean_prior:
-        t, g, _ = model._add_prior(x, goals, t, g, g)
     return _floored(floor, x, goals, t, g)
