@@ -154,6 +154,11 @@ class RunConfig:
                               f"{', '.join(sorted(METRICS))}; got {m.kind!r}, {m.metric!r}")
         if m.kind == "ntf" and m.euclidean_prior:
             raise ConfigError("model.euclidean_prior is for metric models, not kind 'ntf'")
+        if (m.kind, m.metric) == ("metric", "l1linf") and m.groups is not None and not (
+                isinstance(m.groups, int) and not isinstance(m.groups, bool) and m.groups >= 1
+                and m.latent % m.groups == 0):
+            raise ConfigError(f"model.groups must be null or a whole divisor of model.latent ({m.latent}); "
+                              f"got {m.groups!r}")
         if not (m.sigma_high >= 0 and 0 <= m.high_share <= 1):
             raise ConfigError(f"model.sigma_high must be >= 0 and model.high_share in [0, 1]; got "
                               f"{m.sigma_high!r}, {m.high_share!r}")

@@ -242,7 +242,7 @@ GRID = {"grid_levels": 3, "grid_min_res": 3, "grid_max_res": 12, "grid_table_siz
 @pytest.mark.parametrize("dof,kw", [(2, {}), (3, {"euclidean_prior": True}), (3, {"metric": "euclidean", "width": 64}),
                                     (2, {"sigma_high": 6.0}), (2, GRID), (3, GRID), (2, {"n_freq": 80}),
                                     (3, {**GRID, "n_freq": 64}), (2, {"sharpness": 30.0}), (2, {"kind": "ntf"}),
-                                    (3, {"kind": "ntf", **GRID})])
+                                    (3, {"kind": "ntf", **GRID}), (2, {"groups": 4})])
 @pytest.mark.parametrize("n", [7, 20])
 def test_the_numpy_copy_matches_the_torch_model(dof, kw, n):
     """model/numpy_field.py answers the planners' small CPU batches: same embedding, tangents,
@@ -457,6 +457,33 @@ def test_a_grid_cell_moves_the_field_only_where_it_is_read():
         after = m.embed(q)
     moved = (after - before).abs().amax(-1)
     assert moved[0] > 1e-3 and float(moved[1:].max()) == 0.0
+
+
+def test_groups_split_the_latent_and_a_bad_split_is_refused():
+    """ModelConfig.groups sets the L1-of-L-infinity metric's a groups of latent / a: with one group the
+    L1-of-L-infinity metric is a (soft) maximum over the whole latent, with one entry a group an
+    L1 sum; unset, the paper's square split; a split that does not divide the latent is refused
+    by the config check and by the metric itself."""
+    from ntrl_core.config import ConfigError, RunConfig
+
+    x, y = torch.zeros(1, 64), torch.zeros(1, 64)
+    y[0, :8] = 0.1  # eight entries differ, all in the first eighth
+    d = torch.sqrt((x - y) ** 2 + 1e-6)  # the metric's smoothed |x - y|
+    got = {}
+    for a in (1, 8, 64):
+        met = TimeField(2, ModelConfig(**{**SMALL, "groups": a, "sharpness": 1000.0})).metric
+        assert (met.a, met.b) == (a, 64 // a)
+        hard = 0.2 * float(d.reshape(a, -1).amax(-1).sum())  # c * sum of each group's maximum
+        got[a] = float(met(x, y))
+        assert abs(got[a] - hard) < 0.03 * hard
+    assert got[1] < got[8] < 0.2 * got[64]  # 0.02, 0.021, 0.17: the split decides the distance
+    assert TimeField(2, ModelConfig(**SMALL)).metric.a == 8
+    for kind in ("iqe", "pqe"):  # their components stay the square split
+        assert TimeField(2, ModelConfig(**{**SMALL, "metric": kind, "groups": 4})).metric.k == 8
+    with pytest.raises(ConfigError, match="model.groups"):
+        RunConfig.from_dict({"model": {"groups": 7}}).check()
+    with pytest.raises(ValueError, match="7 equal groups"):
+        TimeField(2, ModelConfig(**{**SMALL, "groups": 7}))
 
 
 def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():

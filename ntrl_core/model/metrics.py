@@ -145,12 +145,17 @@ METRICS: dict[str, type[nn.Module]] = {
 }
 
 
-def make_metric(name: str, latent: int, scale: float, sharpness: float = 10.0) -> nn.Module:
+def make_metric(name: str, latent: int, scale: float, sharpness: float = 10.0,
+                groups: int | None = None) -> nn.Module:
     """A metric over a latent of ``latent`` entries (16 x 16 = 256 by default); sharpness: the
-    L1-of-L-infinity metric's soft maximum (its k)."""
+    L1-of-L-infinity metric's soft maximum (its k); groups: its number of groups a (None:
+    sqrt(latent)), each of latent / a entries. IQE and PQE keep the square split."""
     side = int(round(math.sqrt(latent)))
     if name == "l1linf":
-        return L1LInf(side, latent // side, scale, sharpness)
+        a = side if groups is None else groups
+        if latent % a:
+            raise ValueError(f"latent {latent} does not split into {a} equal groups")
+        return L1LInf(a, latent // a, scale, sharpness)
     if name in ("iqe", "pqe"):
         return METRICS[name](side, latent // side, scale)
     if name not in METRICS:

@@ -49,6 +49,10 @@ class ModelConfig:
     scale: float = 0.2  # c: 0.2 point robots, 0.1 arms
     #: k of the L1-of-L-infinity metric's soft maximum, (logsumexp(k d) - ln b) / k: the demo's 10
     sharpness: float = 10.0
+    #: the L1-of-L-infinity metric's groups a, of latent / a entries each; None: a = sqrt(latent),
+    #: the paper's 16 x 16. Fewer, longer groups make it more of a maximum, more groups more of
+    #: an L1 sum. IQE and PQE keep their square split
+    groups: int | None = None
     #: T = |q_s - q_g| + D(f(q_s), f(q_g)): the exact lower bound (speed <= 1) built in, D learns
     #: the excess; a sum of metrics is a metric. Off by default until measured (docs/RESULTS.md).
     euclidean_prior: bool = False
@@ -77,7 +81,7 @@ class TimeField(nn.Module):
         self.attention = CrossAttention(fin, cfg.token_dim, cfg.heads) if cfg.point_cloud else None
         self.trunk = PirateTrunk(fin, cfg.width, cfg.blocks, cfg.latent)
         if cfg.kind == "metric":
-            self.metric = make_metric(cfg.metric, cfg.latent, cfg.scale, cfg.sharpness)
+            self.metric = make_metric(cfg.metric, cfg.latent, cfg.scale, cfg.sharpness, cfg.groups)
             self.tau = None
         elif cfg.kind == "ntf":
             if cfg.euclidean_prior:  # T = |q_s - q_g| / tau has the straight line in it already
