@@ -484,6 +484,10 @@ def test_groups_split_the_latent_and_a_bad_split_is_refused():
         RunConfig.from_dict({"model": {"groups": 7}}).check()
     with pytest.raises(ValueError, match="7 equal groups"):
         TimeField(2, ModelConfig(**{**SMALL, "groups": 7}))
+    from ntrl_core.config import defaults_for_kind
+
+    assert defaults_for_kind("maze", 2).model.groups == 8  # 8 x 32: lower on every maze (RESULTS 3am)
+    assert all(defaults_for_kind(k, d).model.groups is None for k, d in (("c3d", 3), ("indoor", 3), ("arm", 7)))
 
 
 def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():
