@@ -48,7 +48,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[TimeField, d
         mcfg = ModelConfig(**blob["run_config"]["model"])
         model = TimeField(int(blob["dof"]), mcfg)
         model.load_state_dict(blob["state_dict"])
-    except (KeyError, TypeError, RuntimeError) as e:
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:  # ValueError: settings the model refuses
         raise CheckpointError(f"checkpoint {path} does not match this version of ntrl: {str(e)[:200]}") from None
     meta = {k: v for k, v in blob.items() if k != "state_dict"}
     return model.to(device).eval(), meta

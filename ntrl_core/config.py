@@ -266,7 +266,7 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # the metric's 256 entries in 8 groups of 32, not the paper's 16 x 16: lower on all ten
         # paired runs (six seeds on maze_c, two on maze_a and maze_b), 0.073 points on average;
         # maze_c 1.184 % over six seeds against 1.265, which puts ours ahead of NTF there (1.228).
-        # 4 groups were level with 8 on maze_c, 32 worse (docs/RESULTS.md 3am). 3D kinds keep
+        # 4 groups were level with 8 on maze_c, 32 worse (one seed; docs/RESULTS.md 3am). 3D kinds keep
         # the square split until it is measured there
         cfg.model.groups = 8
         # L_N at a fifth of the demo's weight: at or below the full weight in seven of eight

@@ -490,6 +490,28 @@ def test_groups_split_the_latent_and_a_bad_split_is_refused():
     assert all(defaults_for_kind(k, dof).model.groups is None for k, dof in (("c3d", 3), ("indoor", 3), ("arm", 7)))
 
 
+def test_a_checkpoint_keeps_its_groups(tmp_path):
+    """The split has no weights of its own, so only the saved config can restore it: a field
+    saved at 8 groups loads at 8 with the same times, and a config the metric refuses (7 groups
+    of a 64-entry latent) is a corrupt checkpoint, not a traceback."""
+    from ntrl_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from ntrl_core.config import RunConfig
+
+    cfg = RunConfig(model=ModelConfig(**{**SMALL, "groups": 4}))
+    m = TimeField(2, cfg.model)
+    save_checkpoint(tmp_path / "g4.pt", m, cfg.to_dict())
+    loaded, _ = load_checkpoint(tmp_path / "g4.pt")
+    assert (loaded.metric.a, loaded.metric.b) == (4, 16)
+    q = torch.rand(5, 2) - 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(q, q.flip(0)), m.eval()(q, q.flip(0)))
+    bad = cfg.to_dict()
+    bad["model"]["groups"] = 7
+    save_checkpoint(tmp_path / "g7.pt", m, bad)
+    with pytest.raises(CheckpointError, match="does not match"):
+        load_checkpoint(tmp_path / "g7.pt")
+
+
 def test_sharpness_sets_the_soft_maximum_and_mazes_default_to_30():
     """ModelConfig.sharpness is the metric's k: the group maximum comes closer to the hard
     maximum as it grows; mazes default to 30, the other kinds keep the demo's 10, and a saved
