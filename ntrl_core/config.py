@@ -266,8 +266,8 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # the metric's 256 entries in 8 groups of 32, not the paper's 16 x 16: lower on all ten
         # paired runs (six seeds on maze_c, two on maze_a and maze_b), 0.073 points on average;
         # maze_c 1.184 % over six seeds against 1.265, which puts ours ahead of NTF there (1.228).
-        # 4 groups were level with 8 on maze_c, 32 worse (one seed; docs/RESULTS.md 3am). 3D kinds keep
-        # the square split until it is measured there
+        # 4 groups were level with 8 on maze_c, 32 worse (docs/RESULTS.md 3am; 3an: +0.037 over
+        # two seeds). Indoors too (below)
         cfg.model.groups = 8
         # L_N at a fifth of the demo's weight: at or below the full weight in seven of eight
         # paired runs over the three mazes and three seeds, 0.02 points lower on average (maze_b
@@ -307,6 +307,10 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # neighbours rose over the last third (3ae)
         cfg.roadmap = RoadmapConfig(nodes=20_000, neighbours=128 if kind == "indoor" else 64,
                                     stretch={"maze": 0.008, "c3d": 0.03, "indoor": 0.02}[kind])
+    if kind == "indoor":
+        # the metric's 8 groups of 32, as in the mazes: lower on all four indoor pairs (two plans,
+        # two seeds) after 150 epochs, 0.19 points on average (3.3 se; docs/RESULTS.md 3an)
+        cfg.model.groups = 8
     if kind in ("maze", "c3d"):
         # the anchors at a quarter of the weight: lower than at 1.0 in seven of eight paired runs
         # over the three mazes, 0.07 points on average; 0.5 is level with it (maze_c prefers it)

@@ -463,7 +463,8 @@ def test_groups_split_the_latent_and_a_bad_split_is_refused():
     """ModelConfig.groups sets the L1-of-L-infinity metric's a groups of latent / a: with one
     group it is a (soft) maximum over the whole latent, with one entry a group an L1 sum; unset,
     the paper's square split; a split that does not divide the latent is refused by the config
-    check and by the metric itself; mazes default to 8 groups, the other kinds to the square."""
+    check and by the metric itself; mazes and indoor plans default to 8 groups, c3d and arms to the
+    square."""
     from ntrl_core.config import ConfigError, RunConfig
 
     x, y = torch.zeros(1, 64), torch.zeros(1, 64)
@@ -487,7 +488,8 @@ def test_groups_split_the_latent_and_a_bad_split_is_refused():
     from ntrl_core.config import defaults_for_kind
 
     assert defaults_for_kind("maze", 2).model.groups == 8  # 8 x 32: lower on every maze (RESULTS 3am)
-    assert all(defaults_for_kind(k, dof).model.groups is None for k, dof in (("c3d", 3), ("indoor", 3), ("arm", 7)))
+    assert defaults_for_kind("indoor", 3).model.groups == 8  # lower on all four indoor pairs (3an)
+    assert all(defaults_for_kind(k, dof).model.groups is None for k, dof in (("c3d", 3), ("arm", 7)))
 
 
 def test_a_checkpoint_keeps_its_groups(tmp_path):
