@@ -309,7 +309,8 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
                                     stretch={"maze": 0.008, "c3d": 0.03, "indoor": 0.02}[kind])
     if kind == "indoor":
         # the metric's 8 groups of 32, as in the mazes: lower on all four indoor pairs (two plans,
-        # two seeds) after 150 epochs, 0.19 points on average (3.3 se; docs/RESULTS.md 3an)
+        # two seeds) after 150 epochs, 0.19 points on average (3.3 se; docs/RESULTS.md 3an).
+        # c3d keeps the square split: level over five pairs (-0.009, se 0.025), more minima
         cfg.model.groups = 8
     if kind in ("maze", "c3d"):
         # the anchors at a quarter of the weight: lower than at 1.0 in seven of eight paired runs
