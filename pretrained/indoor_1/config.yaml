@@ -16,6 +16,7 @@ model:
   latent: 256
   scale: 0.2
   sharpness: 10.0
+  groups: 8
   euclidean_prior: false
   point_cloud: false
   tokens: 64
