@@ -257,18 +257,21 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # epochs and up to 2 points mid-run (docs/RESULTS.md 3r); below them too on maze_a and
         # c3d_0 at the end, level on indoor_0, up to 0.06 points above on maze_b (3t)
         cfg.train.ema_decay = 0.9
+    if kind in ("maze", "indoor"):
+        # the metric's 256 entries in 8 groups of 32, not the paper's 16 x 16. Mazes: lower on all
+        # ten paired runs (six seeds on maze_c, two on maze_a and maze_b), 0.073 points on
+        # average, which puts ours ahead of NTF on maze_c (1.184 % over six seeds against 1.228);
+        # 4 groups level with 8 there (+0.037 over two seeds), 32 worse (docs/RESULTS.md 3am,
+        # 3an). Indoors: lower on all four pairs (two plans, two seeds) after 150 epochs, 0.19
+        # points (3.3 se). c3d keeps the square split: level over five pairs (-0.009, se 0.025)
+        # with more spurious minima (3an)
+        cfg.model.groups = 8
     if kind == "maze":
         # a sharper soft maximum in the L1-of-L-infinity metric than the demo's k = 10, at whose
         # small per-entry differences a group's maximum is nearly its mean: 0.06 points lower
         # on the mazes over six paired runs (maze_c 1.39-1.41 against 1.47-1.52 % on three
         # seeds); no better in 3D, where k stays 10 (docs/RESULTS.md 3v)
         cfg.model.sharpness = 30.0
-        # the metric's 256 entries in 8 groups of 32, not the paper's 16 x 16: lower on all ten
-        # paired runs (six seeds on maze_c, two on maze_a and maze_b), 0.073 points on average;
-        # maze_c 1.184 % over six seeds against 1.265, which puts ours ahead of NTF there (1.228).
-        # 4 groups were level with 8 on maze_c, 32 worse (docs/RESULTS.md 3am; 3an: +0.037 over
-        # two seeds). Indoors too (below)
-        cfg.model.groups = 8
         # L_N at a fifth of the demo's weight: at or below the full weight in seven of eight
         # paired runs over the three mazes and three seeds, 0.02 points lower on average (maze_b
         # 0.07); the term's pull across narrow corridors costs more than it aligns there
@@ -307,11 +310,6 @@ def defaults_for_kind(kind: str, dof: int) -> RunConfig:
         # neighbours rose over the last third (3ae)
         cfg.roadmap = RoadmapConfig(nodes=20_000, neighbours=128 if kind == "indoor" else 64,
                                     stretch={"maze": 0.008, "c3d": 0.03, "indoor": 0.02}[kind])
-    if kind == "indoor":
-        # the metric's 8 groups of 32, as in the mazes: lower on all four indoor pairs (two plans,
-        # two seeds) after 150 epochs, 0.19 points on average (3.3 se; docs/RESULTS.md 3an).
-        # c3d keeps the square split: level over five pairs (-0.009, se 0.025), more minima
-        cfg.model.groups = 8
     if kind in ("maze", "c3d"):
         # the anchors at a quarter of the weight: lower than at 1.0 in seven of eight paired runs
         # over the three mazes, 0.07 points on average; 0.5 is level with it (maze_c prefers it)
