@@ -6,7 +6,8 @@ docs/RESULTS.md 3af kept ema0.97, so read them with --average ema0.97 --keep ntf
 --keep names another for its variant. Per maze and variant the table gives each seed's relative
 error (%), the mean and standard deviation over seeds, and against the baseline variant the
 paired difference on the seeds both have (mean, its standard error, and on how many of them the
-baseline is ahead). A later score of the same run replaces an earlier one.
+baseline is ahead). A later score of the same run replaces an earlier one, with a warning
+that names both files (a rescore is meant to replace; two runs given one name are not).
 
     python scripts/ablation_table.py docs/results/diag_weight_average_s3*.json \
         --average ema0.97 --keep ntf=ema0.9 [--value maze_c_ntf_s2=1.341] [--json OUT.json] [--plot FIG.png]
@@ -62,10 +63,13 @@ def strip_suffix(variant: str, suffix: str, baseline: str) -> str | None:
 
 
 def collect(rows: list[dict], average: str, keep: dict[str, str], suffix: str | None = None,
-            baseline: str = "ours") -> dict[tuple[str, str], dict[int, float]]:
+            baseline: str = "ours", replaced: list[str] | None = None) -> dict[tuple[str, str], dict[int, float]]:
     """diag_weight_average rows -> {(maze, variant): {seed: relative error in %}}; with suffix,
-    only that protocol's runs, named as strip_suffix names them."""
+    only that protocol's runs, named as strip_suffix names them. A row whose run was scored
+    before replaces that score; with ``replaced`` a line saying so is appended there for each
+    (a row's optional "file" key names where it came from)."""
     out: dict[tuple[str, str], dict[int, float]] = {}
+    seen: dict[tuple[str, str, int], dict] = {}
     for r in rows:
         maze, variant, seed = parse_name(r["run"])
         if suffix:
@@ -76,7 +80,13 @@ def collect(rows: list[dict], average: str, keep: dict[str, str], suffix: str | 
         if key not in r:
             has = sorted(k for k in r if k.startswith("ema"))
             raise ValueError(f"run {r['run']!r} has no {key!r} score (has {has})")
-        out.setdefault((maze, variant), {})[seed] = 100.0 * r[key]["rel_error"]
+        value = 100.0 * r[key]["rel_error"]
+        earlier = seen.get((maze, variant, seed))
+        if earlier is not None and replaced is not None:
+            replaced.append(f"{r['run']} is scored twice: {earlier['value']:.3f} % ({earlier['file']}) "
+                            f"replaced by {value:.3f} % ({r.get('file', '?')})")
+        seen[(maze, variant, seed)] = {"value": value, "file": r.get("file", "?")}
+        out.setdefault((maze, variant), {})[seed] = value
     return out
 
 
@@ -171,8 +181,11 @@ def main() -> int:
     a = ap.parse_args()
     try:
         keep = dict(pair(k, "--keep VARIANT=AVERAGE") for k in a.keep)
-        rows = [r for f in a.scores for r in json.loads(Path(f).read_text())["runs"]]
-        values = collect(rows, a.average, keep, a.suffix, a.baseline)
+        rows = [{**r, "file": f} for f in a.scores for r in json.loads(Path(f).read_text())["runs"]]
+        replaced: list[str] = []
+        values = collect(rows, a.average, keep, a.suffix, a.baseline, replaced)
+        for line in replaced:
+            print(f"ablation_table: warning: {line}", file=sys.stderr)
         for item in a.value:
             run, pct = pair(item, "--value RUN=PERCENT")
             maze, variant, seed = parse_name(run)

@@ -134,3 +134,24 @@ def test_a_selection_with_no_runs_is_refused_before_any_output(tmp_path, monkeyp
     assert main() == 2
     assert "no runs selected" in capsys.readouterr().err
     assert not fig.exists()
+
+
+def test_a_run_scored_in_two_files_is_replaced_with_a_warning_naming_both(tmp_path, monkeypatch, capsys):
+    import json
+
+    from ablation_table import main
+
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    first.write_text(json.dumps({"runs": [_row("maze_a_ours_s0", 0.01, 0.0100), _row("maze_a_noN_s0", 0.01, 0.0110)]}))
+    second.write_text(json.dumps({"runs": [_row("maze_a_ours_s0", 0.01, 0.0120)]}))
+    monkeypatch.setattr(sys, "argv", ["ablation_table.py", str(first), str(second)])
+    assert main() == 0
+    out = capsys.readouterr()
+    assert "maze_a_ours_s0 is scored twice: 1.000 %" in out.err and "1.200 %" in out.err
+    assert str(first) in out.err and str(second) in out.err
+    assert "1.200" in out.out  # the later score is the one in the table
+    assert "noN" not in out.err  # a run scored once is not warned about
+
+    replaced: list[str] = []
+    collect([_row("maze_a_ours_s0", 0.01, 0.01)], "ema0.9", {}, replaced=replaced)
+    assert replaced == []
