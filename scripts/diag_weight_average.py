@@ -155,11 +155,11 @@ def main() -> int:
                     **{f"ema{d}": moving_average(states, d, None if a.constant else first) for d in a.decays}}
         row = {"run": name, "snapshots": len(states), "first_epoch": first, "goals": n_goals, "grid": grid,
                "ref_grid": ref_grid}
-        for name, state in averages.items():
+        for average, state in averages.items():
             run.model.load_state_dict(state)
             run.model.eval()
             e = fmm_error(run.model, run.robot, run.speed, goals, grid, ref_grid=ref_grid, refs=refs)
-            row[name] = {"rel_error": e["rel_error"], "spurious_minima": e["spurious_minima"]}
+            row[average] = {"rel_error": e["rel_error"], "spurious_minima": e["spurious_minima"]}
         rows.append(row)
         print(name + ": " + ", ".join(f"{k} {100 * v['rel_error']:.3f} %" for k, v in row.items()
                                     if isinstance(v, dict)))

@@ -129,7 +129,9 @@ def test_the_command_records_runs_under_their_names_and_appends_to_the_scores(tm
     assert data["runs"][1]["last"]["rel_error"] == pytest.approx(0.03)  # r1's last snapshot, 1 + 2
     assert data["runs"][2]["last"]["rel_error"] == pytest.approx(0.04)
     assert data["configs"] == "settings_s1/" and data["machine"] == "test host"
-    assert "maze_a_ours_s0 was in" in capsys.readouterr().err
+    printed = capsys.readouterr()
+    assert "maze_a_ours_s0: last 3.000 %" in printed.out and "maze_a_noN_s0: last 4.000 %" in printed.out
+    assert "maze_a_ours_s0 was in" in printed.err
     monkeypatch.setattr(sys, "argv", argv[:3] + ["--names", "only_one"])
     assert dwa.main() == 2
     assert "1 names for 2 runs" in capsys.readouterr().err
