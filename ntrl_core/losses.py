@@ -74,6 +74,12 @@ class LossConfig:
     #: a step into or across a wall thinner than h pays for it (needs ntrl_loss's ``speed``)
     td_cost: str = "start"
     td_points: int = 3
+    #: charge only a T above its one-step backup, relu(T(q) - cost - T(q'))^2: the true field
+    #: keeps T(q) <= cost(q -> q') + T(q') for every step and meets it only along its own
+    #: optimal direction, so the squared residual along a policy that is off by an angle pulls
+    #: T up by ~h |grad T| angle^2 / 2 a step, a bias that adds up along the field's descents
+    #: (without anchors the trained maze_a's T rose 50 % above the truth; docs/RESULTS.md 3ao)
+    td_one_sided: bool = False
     #: P-NTFields viscosity epsilon (0 = off): S* (|grad T| - eps Lap T) = 1
     viscosity: float = 0.0
     #: L_SC, a penalty on convex kinks: w_semiconcave * relu(D2 / h - semiconcave_tol)^2 at each
@@ -253,7 +259,10 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
                                         cfg, speed).split(b)
             # a step that would overshoot the other end teaches nothing sound
             ms, mg = (t > cost_s).float(), (t > cost_g).float()
-        ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2
+        rs, rg = t - cost_s - ts1, t - cost_g - tg1
+        if cfg.td_one_sided:
+            rs, rg = rs.clamp_min(0.0), rg.clamp_min(0.0)
+        ltd = ms * rs**2 + mg * rg**2
         parts["td"] = ltd
         total = total + cfg.w_td * ltd
 
