@@ -38,7 +38,7 @@ class Batch:
 
 #: the LossConfig settings that may follow the learning rate's cosine to a ``NAME_end`` value
 #: (train.py), and that ntrl_loss takes as keyword arguments of the same names
-SCHEDULED_LOSS_SETTINGS = ("lambda_c", "w_eikonal", "w_normal")
+SCHEDULED_LOSS_SETTINGS = ("lambda_c", "w_eikonal", "w_normal", "w_td")
 
 
 @dataclass
@@ -53,6 +53,10 @@ class LossConfig:
     #: spurious minima and the late ones fit the anchors and TD targets. None: constant
     w_eikonal_end: float | None = None
     w_td: float = 1e-3
+    #: L_TD's weight at the end of a training run, along the same cosine: without anchors the
+    #: squared TD residual first lifts the field towards the truth, then past it (docs/RESULTS.md
+    #: 3ao), so a weight that eases off keeps the lift. None: constant
+    w_td_end: float | None = None
     w_normal: float = 1e-3
     #: L_N's weight at the end of a training run, along the same cosine as w_eikonal_end: the
     #: paper's case for the term is an early one (a prior against shortcuts through walls before
@@ -209,13 +213,13 @@ def _penalty(r: Tensor, huber: float | None) -> Tensor:
 def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, upper: Tensor,
               ctx: Tensor | None = None, speed: Callable[[Tensor], Tensor] | None = None,
               input_grad: str = "tangent", per_pair: bool = False, lambda_c: float | Tensor | None = None,
-              w_eikonal: float | Tensor | None = None, w_normal: float | Tensor | None = None
-              ) -> tuple[Tensor, dict[str, Tensor]]:
+              w_eikonal: float | Tensor | None = None, w_normal: float | Tensor | None = None,
+              w_td: float | Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """-> (scalar loss, per-term detached means for logging: tensors, so no sync here).
     per_pair: the logs also hold "per_pair", each pair's detached loss (B,).
     lambda_c: the causality weight's lambda now (a 0-d tensor, so that a compiled loss is not
-    recompiled as it changes); None: cfg.lambda_c. w_eikonal, w_normal: L_E's and L_N's weights
-    now, likewise; None: cfg.w_eikonal, cfg.w_normal.
+    recompiled as it changes); None: cfg.lambda_c. w_eikonal, w_normal, w_td: L_E's, L_N's and
+    L_TD's weights now, likewise; None: cfg.w_eikonal, cfg.w_normal, cfg.w_td.
 
     lower/upper: (dof,) unit bounds. speed: q (N, dof) -> S*(q) (N,), for td_cost "path".
     input_grad: "tangent" (forward tangents) or "autograd" (double backward) for grad_q T."""
@@ -264,7 +268,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
             rs, rg = rs.clamp_min(0.0), rg.clamp_min(0.0)
         ltd = ms * rs**2 + mg * rg**2
         parts["td"] = ltd
-        total = total + cfg.w_td * ltd
+        total = total + (cfg.w_td if w_td is None else w_td) * ltd
 
     if cfg.rollout_steps > 0:
         if speed is None:

@@ -378,10 +378,11 @@ def test_causality_lambda_follows_the_cosine_to_its_end_value():
     ("lambda_c", {"lambda_c_end": 0.1}, (0.5, 0.3, 0.1), 2e-6),
     ("w_eikonal", {"w_eikonal": 0.02, "w_eikonal_end": 0.0}, (0.02, 0.01, 0.0), 1e-8),
     ("w_normal", {"w_normal": 1e-3, "w_normal_end": 0.0}, (1e-3, 5e-4, 0.0), 2e-9),
+    ("w_td", {"w_td": 3e-3, "w_td_end": 0.0}, (3e-3, 1.5e-3, 0.0), 5e-9),
 ])
 def test_training_with_an_end_value_logs_and_uses_the_scheduled_setting(tmp_path, monkeypatch, name, schedule,
                                                                          want, tol):
-    """loss.lambda_c_end, loss.w_eikonal_end and loss.w_normal_end: the setting follows the cosine, is logged per
+    """loss.lambda_c_end, w_eikonal_end, w_normal_end and w_td_end: the setting follows the cosine, is logged per
     epoch and reaches ntrl_loss; without an end value ntrl_loss gets None (the config's own)."""
     import ntrl_core.train as train_mod
 
@@ -431,6 +432,16 @@ def test_the_normal_weight_passed_in_replaces_the_configs():
         assert float(got) == pytest.approx(float(want), rel=1e-6)
     assert float(ntrl_loss(far, batch, LossConfig(**off), LO, HI, w_normal=torch.tensor(0.5))[0]) > 100 * float(
         ntrl_loss(far, batch, LossConfig(**off), LO, HI, w_normal=torch.tensor(1e-3))[0]) > 0
+
+
+def test_the_td_weight_passed_in_replaces_the_configs():
+    batch, far = _free_batch(), ScaledEuclid(2.0)  # a step of h lowers T by 2h and costs h: L_TD is far from zero
+    off = dict(eikonal=False, normal=False, causality=False)
+    for w in (0.0, 3e-3, 0.5):
+        want, _ = ntrl_loss(far, batch, LossConfig(**off, w_td=w), LO, HI)
+        got, _ = ntrl_loss(far, batch, LossConfig(**off, w_td=3e-3), LO, HI, w_td=torch.tensor(w))
+        assert float(got) == pytest.approx(float(want), rel=1e-6)
+    assert float(ntrl_loss(far, batch, LossConfig(**off), LO, HI, w_td=torch.tensor(0.0))[0]) == 0.0
 
 
 def test_tiny_training_run_learns_free_space_to_stated_error(tmp_path):
@@ -615,7 +626,8 @@ def test_config_rejects_unknown_keys(tmp_path):
                                          ("loss: {w_eikonal_end: -0.01}", "w_eikonal"),
                                          ("loss: {w_eikonal: -1}", "w_eikonal"),
                                          ("loss: {w_normal_end: -1.0e-4}", "w_normal"),
-                                         ("loss: {w_normal: -1}", "w_normal")])
+                                         ("loss: {w_normal: -1}", "w_normal"),
+                                         ("loss: {w_td_end: -1.0e-3}", "w_td")])
 def test_config_rejects_values_that_cannot_work(tmp_path, text, match):
     p = tmp_path / "c.yaml"
     p.write_text(text + "\n")
