@@ -492,20 +492,20 @@ def test_groups_split_the_latent_and_a_bad_split_is_refused():
     assert all(defaults_for_kind(k, dof).model.groups is None for k, dof in (("c3d", 3), ("arm", 7)))
 
 
-def test_the_shipped_indoor_and_c3d_fields_have_their_kinds_default_split():
-    """The shipped 3D fields are the ones the benchmarks report, trained at their kind's
-    defaults: the indoor plans at 8 groups of 32 (reshipped in RESULTS 2z), c3d at the square
-    16 x 16. The split has no weights, so only the saved config can carry it."""
+def test_the_shipped_fields_have_their_kinds_default_split():
+    """The shipped fields are the ones the benchmarks report, trained at their kind's
+    defaults: maze_a and the indoor plans at 8 groups of 32 (reshipped in RESULTS 2aa and 2z),
+    c3d at the square 16 x 16. The split has no weights, so only the saved config can carry it."""
     from pathlib import Path
 
     from ntrl_core.config import defaults_for_kind
     from ntrl_core.run import Run
 
     root = Path(__file__).resolve().parent.parent / "pretrained"
-    for name, split in (("indoor_0", (8, 32)), ("indoor_1", (8, 32)), ("c3d_0", (16, 16))):
+    for name, split in (("maze_a", (8, 32)), ("indoor_0", (8, 32)), ("indoor_1", (8, 32)), ("c3d_0", (16, 16))):
         run = Run.load(root / name)
         assert (run.model.metric.a, run.model.metric.b) == split, name
-        assert run.config.model.groups == defaults_for_kind(run.scene.kind, 3).model.groups, name
+        assert run.config.model.groups == defaults_for_kind(run.scene.kind, run.robot.dof).model.groups, name
 
 
 def test_a_checkpoint_keeps_its_groups(tmp_path):

@@ -16,6 +16,7 @@ model:
   latent: 256
   scale: 0.2
   sharpness: 30.0
+  groups: 8
   euclidean_prior: false
   point_cloud: false
   tokens: 64
@@ -63,7 +64,7 @@ samples:
   cache_dir: null
   cache_max_mb: 1024.0
 train:
-  epochs: 5000
+  epochs: 307
   batch_size: 2000
   steps_per_epoch: 5
   lr: 0.004
@@ -85,7 +86,7 @@ train:
   eval_ref_grid: 1024
   eval_goals: 10
   target_rel_error: null
-  time_budget_s: 600
+  time_budget_s: null
   val_pairs: 0
   priority: 0.0
   priority_uniform: 0.5
