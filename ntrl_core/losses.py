@@ -82,7 +82,9 @@ class LossConfig:
     #: keeps T(q) <= cost(q -> q') + T(q') for every step and meets it only along its own
     #: optimal direction, so the squared residual along a policy that is off by an angle pulls
     #: T up by ~h |grad T| angle^2 / 2 a step, a bias that adds up along the field's descents
-    #: (without anchors the trained maze_a's T rose 50 % above the truth; docs/RESULTS.md 3ao)
+    #: (without anchors the maze fields' T rose to 1.3-1.5x the anchored fields'). Measured
+    #: off: one-sided, the term gives up the lift that is its use (the local terms leave T
+    #: below the truth) and does what -L_TD does, with anchors and without (docs/RESULTS.md 3ao)
     td_one_sided: bool = False
     #: P-NTFields viscosity epsilon (0 = off): S* (|grad T| - eps Lap T) = 1
     viscosity: float = 0.0
