@@ -54,8 +54,10 @@ class LossConfig:
     w_eikonal_end: float | None = None
     w_td: float = 1e-3
     #: L_TD's weight at the end of a training run, along the same cosine: without anchors the
-    #: squared TD residual first lifts the field towards the truth, then past it (docs/RESULTS.md
-    #: 3ao), so a weight that eases off keeps the lift. None: constant
+    #: squared TD residual first lifts the field towards the truth, then past it, and eased to 0
+    #: it kept the lift (the mazes at 0.45-0.92x -L_TD's error after 250 epochs, where the
+    #: constant weight ended at 1.8-3.0x it; docs/RESULTS.md 3ao). With anchors, which hold the
+    #: far levels up, it was no better than constant, so the mazes keep None (constant)
     w_td_end: float | None = None
     w_normal: float = 1e-3
     #: L_N's weight at the end of a training run, along the same cosine as w_eikonal_end: the
