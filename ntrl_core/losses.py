@@ -54,10 +54,12 @@ class LossConfig:
     w_eikonal_end: float | None = None
     w_td: float = 1e-3
     #: L_TD's weight at the end of a training run, along the same cosine: without anchors the
-    #: squared TD residual first lifts the field towards the truth, then past it, and eased to 0
-    #: it kept the lift (the mazes at 0.45-0.92x -L_TD's error after 250 epochs, where the
-    #: constant weight ended at 1.8-3.0x it; docs/RESULTS.md 3ao). With anchors, which hold the
-    #: far levels up, it was no better than constant, so the mazes keep None (constant)
+    #: squared TD residual first lifts the field towards the truth, then past it (a step along
+    #: the current -grad T costs at least what it saves in the true field, so the backup is
+    #: biased up wherever that direction is off); eased to 0 it kept the lift (the mazes at
+    #: 0.45-0.92x -L_TD's error after 250 epochs, where the constant weight ended at 1.8-3.0x
+    #: it; docs/RESULTS.md 3ao). With anchors, which hold the far levels up, it was no better
+    #: than constant, so the mazes keep None (constant)
     w_td_end: float | None = None
     w_normal: float = 1e-3
     #: L_N's weight at the end of a training run, along the same cosine as w_eikonal_end: the
@@ -80,14 +82,6 @@ class LossConfig:
     #: a step into or across a wall thinner than h pays for it (needs ntrl_loss's ``speed``)
     td_cost: str = "start"
     td_points: int = 3
-    #: charge only a T above its one-step backup, relu(T(q) - cost - T(q'))^2: the true field
-    #: keeps T(q) <= cost(q -> q') + T(q') for every step and meets it only along its own
-    #: optimal direction, so the squared residual along a policy that is off by an angle pulls
-    #: T up by ~h |grad T| angle^2 / 2 a step, a bias that adds up along the field's descents
-    #: (without anchors the maze fields' T rose to 1.3-1.5x the anchored fields'). Measured
-    #: off: one-sided, the term gives up the lift that is its use (the local terms leave T
-    #: below the truth) and does what -L_TD does, with anchors and without (docs/RESULTS.md 3ao)
-    td_one_sided: bool = False
     #: P-NTFields viscosity epsilon (0 = off): S* (|grad T| - eps Lap T) = 1
     viscosity: float = 0.0
     #: L_SC, a penalty on convex kinks: w_semiconcave * relu(D2 / h - semiconcave_tol)^2 at each
@@ -267,10 +261,7 @@ def ntrl_loss(model: TimeField, batch: Batch, cfg: LossConfig, lower: Tensor, up
                                         cfg, speed).split(b)
             # a step that would overshoot the other end teaches nothing sound
             ms, mg = (t > cost_s).float(), (t > cost_g).float()
-        rs, rg = t - cost_s - ts1, t - cost_g - tg1
-        if cfg.td_one_sided:
-            rs, rg = rs.clamp_min(0.0), rg.clamp_min(0.0)
-        ltd = ms * rs**2 + mg * rg**2
+        ltd = ms * (t - cost_s - ts1) ** 2 + mg * (t - cost_g - tg1) ** 2
         parts["td"] = ltd
         total = total + (cfg.w_td if w_td is None else w_td) * ltd
 

@@ -69,7 +69,7 @@ def collect(rows: list[dict], average: str, keep: dict[str, str], suffix: str | 
     before replaces that score; with ``replaced`` a line saying so is appended there for each
     (a row's optional "file" key names where it came from)."""
     out: dict[tuple[str, str], dict[int, float]] = {}
-    seen: dict[tuple[str, str, int], dict] = {}
+    source: dict[tuple[str, str, int], str] = {}  # each score's file, to name both in a warning
     for r in rows:
         maze, variant, seed = parse_name(r["run"])
         if suffix:
@@ -80,13 +80,11 @@ def collect(rows: list[dict], average: str, keep: dict[str, str], suffix: str | 
         if key not in r:
             has = sorted(k for k in r if k.startswith("ema"))
             raise ValueError(f"run {r['run']!r} has no {key!r} score (has {has})")
-        value = 100.0 * r[key]["rel_error"]
-        earlier = seen.get((maze, variant, seed))
-        if earlier is not None and replaced is not None:
-            replaced.append(f"{r['run']} is scored twice: {earlier['value']:.3f} % ({earlier['file']}) "
+        value, seeds = 100.0 * r[key]["rel_error"], out.setdefault((maze, variant), {})
+        if seed in seeds and replaced is not None:
+            replaced.append(f"{r['run']} is scored twice: {seeds[seed]:.3f} % ({source[maze, variant, seed]}) "
                             f"replaced by {value:.3f} % ({r.get('file', '?')})")
-        seen[(maze, variant, seed)] = {"value": value, "file": r.get("file", "?")}
-        out.setdefault((maze, variant), {})[seed] = value
+        seeds[seed], source[maze, variant, seed] = value, r.get("file", "?")
     return out
 
 

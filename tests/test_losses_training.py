@@ -183,20 +183,6 @@ def test_wrong_speed_is_penalised_by_eikonal_and_td():
     assert float(logs["td"]) == pytest.approx(2 * 0.02**2, rel=0.05)
 
 
-def test_one_sided_td_charges_only_a_field_above_its_backup():
-    """T = 2|d| sits above its steps' backup (a step of h costs h and lowers T by 2h): both forms
-    charge it alike, but for the few steps that pass the other end. T = |d| / 2 sits below (it
-    lowers T by h / 2): only the squared form charges it, (h / 2)^2 an end."""
-    two = LossConfig(eikonal=False, normal=False, causality=False)
-    one = LossConfig(eikonal=False, normal=False, causality=False, td_one_sided=True)
-    high = [float(ntrl_loss(ScaledEuclid(2.0), _free_batch(), c, LO, HI)[1]["td"]) for c in (two, one)]
-    low = [float(ntrl_loss(ScaledEuclid(0.5), _free_batch(), c, LO, HI)[1]["td"]) for c in (two, one)]
-    assert high[0] * 0.99 < high[1] <= high[0] and high[0] == pytest.approx(2 * 0.02**2, rel=0.05)
-    assert low[0] == pytest.approx(2 * 0.01**2, rel=0.05)
-    assert low[1] == 0.0
-    assert RunConfig.from_dict({"loss": {"td_one_sided": True}}).loss.td_one_sided
-
-
 def test_path_costed_td_is_exact_in_free_space_and_needs_the_speed():
     cfg = LossConfig(normal=False, td_cost="path", td_points=4)
     speed = lambda q: torch.ones(len(q), dtype=q.dtype)  # noqa: E731
